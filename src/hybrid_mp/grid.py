@@ -1,0 +1,320 @@
+"""The domain-decomposed grid: cubic cells on PETSc DMDAs, 2D and 3D with the same code.
+
+Conventions every component relies on:
+- A 2D grid is stored as 3D arrays one cell thick in z (`nz = 1`, no z ghosts), so kernels are
+  written once. Arrays are C-ordered and indexed [k, j, i] (z, y, x), as XDMF and HDF5 want.
+- Scalars (phi, pressure, density) live at cell centres on `grid.cells`. Velocity is staggered
+  (MAC): component d lives on the faces normal to axis d, on `grid.faces[d]`, a DMDA with one
+  more point along d on non-periodic axes. Face index i on axis d sits at x_d = origin + i h, the
+  lower face of cell i; cell index i sits at origin + (i + 1/2) h.
+- All DMDAs share one partition, so every rank's ghosted blocks cover the same region of space.
+  Advection DMDAs use a BOX stencil (a back-trace moves diagonally, into corner ghosts); the
+  pressure operator gets its own STAR, width-1 DMDA on the same partition (`grid.star_cells()`).
+- Ghost cells beyond a wall are filled by `Field.update_ghosts` with a mirror rule; periodic and
+  inter-rank ghosts come from PETSc.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from hybrid_mp.errors import UsageError
+from hybrid_mp.stack import petsc
+
+AXES = "xyz"
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Where one DMDA's points are: this rank's ghosted block and owned block, in (x, y, z)."""
+
+    da: object
+    dim: int
+    global_shape: tuple  # points per axis (x, y, z)
+    ghost_start: tuple  # global index of the first ghosted point (may be negative)
+    ghost_shape: tuple
+    own_start: tuple
+    own_shape: tuple
+    stagger: tuple  # position of point 0 in cells from the origin: 0.5 (centre) or 0.0 (face)
+
+    @property
+    def array_shape(self):
+        """Shape of a ghosted local array, (z, y, x)."""
+        return self.ghost_shape[::-1]
+
+    @property
+    def owned(self):
+        """Slices of the owned block inside a ghosted local array, (z, y, x)."""
+        return tuple(
+            slice(o - g, o - g + n)
+            for o, g, n in zip(self.own_start[::-1], self.ghost_start[::-1], self.own_shape[::-1])
+        )
+
+    @property
+    def owned_global(self):
+        """Slices of the owned block inside the global array, (z, y, x): for HDF5 hyperslabs."""
+        return tuple(slice(o, o + n) for o, n in zip(self.own_start[::-1], self.own_shape[::-1]))
+
+    @property
+    def owned_offset(self):
+        """Local index (x, y, z) of the first owned point in the ghosted array."""
+        return tuple(o - g for o, g in zip(self.own_start, self.ghost_start))
+
+
+class Grid:
+    """Cubic cells of size h covering the box `origin + [0, size]`, split over the ranks.
+
+    `resolution` is the number of cells along the largest side. `periodic` is one flag per axis.
+    `ghost` is the ghost width of the advection DMDAs (it bounds the CFL number of a back-trace).
+    """
+
+    def __init__(self, size, resolution, origin=None, periodic=None, ghost=3, proc_sizes=None):
+        PETSc = petsc()
+        self.dim = dim = len(size)
+        if dim not in (2, 3):
+            raise UsageError(f"domain.size has {dim} entries; allowed: 2 (2D) or 3 (3D)")
+        self.size = np.array(size, dtype=float)
+        self.origin = np.zeros(dim) if origin is None else np.array(origin, dtype=float)
+        self.h = float(self.size.max() / resolution)
+        cells = self.size / self.h
+        n = np.rint(cells).astype(int)
+        for d in range(dim):
+            if n[d] < 1 or abs(cells[d] - n[d]) > 1e-6 * max(1.0, cells[d]):
+                raise UsageError(
+                    f"domain.size[{d}] = {self.size[d]:g} is not a whole number of cells of "
+                    f"size h = {self.h:g} (grid.resolution = {resolution}); cells are cubic"
+                )
+        self.periodic = tuple(bool(p) for p in (periodic or (False,) * dim))
+        self.ghost = int(ghost)
+        self.n = tuple(int(v) for v in n) + (1,) * (3 - dim)  # cells per axis (x, y, z)
+        self.comm = PETSc.COMM_WORLD.tompi4py()
+        self._boundary = tuple("periodic" if p else "ghosted" for p in self.periodic)
+
+        cell_da = PETSc.DMDA().create(
+            dim=dim, dof=1, sizes=self.n[:dim], proc_sizes=proc_sizes,
+            boundary_type=self._boundary, stencil_type="box", stencil_width=self.ghost,
+            comm=PETSc.COMM_WORLD,
+        )
+        self.proc_sizes = tuple(cell_da.getProcSizes())
+        self.ranges = [np.asarray(r, dtype=PETSc.IntType) for r in cell_da.getOwnershipRanges()]
+        for d in range(dim):
+            if self.periodic[d] and self.ranges[d].min() < self.ghost:
+                raise UsageError(
+                    f"a periodic {AXES[d]} axis of {self.n[d]} cells split over "
+                    f"{len(self.ranges[d])} ranks leaves blocks thinner than the ghost width "
+                    f"{self.ghost}: use fewer ranks or a finer grid"
+                )
+        self.cells = self._layout(cell_da, (0.5,) * dim)
+        self.faces = []
+        for d in range(dim):
+            sizes, ranges = list(self.n[:dim]), [r.copy() for r in self.ranges]
+            if not self.periodic[d]:
+                sizes[d] += 1
+                ranges[d][-1] += 1
+            da = PETSc.DMDA().create(
+                dim=dim, dof=1, sizes=sizes, proc_sizes=self.proc_sizes,
+                boundary_type=self._boundary, stencil_type="box", stencil_width=self.ghost,
+                ownership_ranges=ranges, comm=PETSc.COMM_WORLD,
+            )
+            stagger = tuple(0.0 if e == d else 0.5 for e in range(dim))
+            self.faces.append(self._layout(da, stagger))
+        self._star = None
+
+    def _layout(self, da, stagger):
+        def pad(t, fill):
+            return tuple(int(v) for v in t) + (fill,) * (3 - self.dim)
+
+        (gs, gm), (os_, om) = da.getGhostCorners(), da.getCorners()
+        return Layout(
+            da=da, dim=self.dim, global_shape=pad(da.getSizes(), 1),
+            ghost_start=pad(gs, 0), ghost_shape=pad(gm, 1),
+            own_start=pad(os_, 0), own_shape=pad(om, 1),
+            stagger=tuple(stagger) + (0.5,) * (3 - self.dim),
+        )
+
+    def star_cells(self):
+        """A cell-centred DMDA with a STAR stencil of width 1 on the same partition (pressure)."""
+        if self._star is None:
+            PETSc = petsc()
+            da = PETSc.DMDA().create(
+                dim=self.dim, dof=1, sizes=self.n[: self.dim], proc_sizes=self.proc_sizes,
+                boundary_type=self._boundary, stencil_type="star", stencil_width=1,
+                ownership_ranges=self.ranges, comm=PETSc.COMM_WORLD,
+            )
+            self._star = self._layout(da, (0.5,) * self.dim)
+        return self._star
+
+    # -- coordinates -----------------------------------------------------------------------
+    def coordinates(self, layout, ghosted=True):
+        """Broadcastable physical coordinates (X, Y, Z) of a layout's points, each (z, y, x)."""
+        start = layout.ghost_start if ghosted else layout.own_start
+        shape = layout.ghost_shape if ghosted else layout.own_shape
+        coords = []
+        for d in range(3):
+            o = self.origin[d] if d < self.dim else 0.0
+            x = o + (np.arange(start[d], start[d] + shape[d]) + layout.stagger[d]) * self.h
+            bshape = [1, 1, 1]
+            bshape[2 - d] = shape[d]
+            coords.append(x.reshape(bshape))
+        return tuple(coords)
+
+    def local_origin(self, layout):
+        """Physical position of the ghosted block's point (0, 0, 0) of `layout`, (x, y, z)."""
+        return tuple(
+            (self.origin[d] if d < self.dim else 0.0)
+            + (layout.ghost_start[d] + layout.stagger[d]) * self.h
+            for d in range(3)
+        )
+
+    @property
+    def cell_volume(self):
+        return self.h**self.dim
+
+    def new_field(self, name, layout=None, bc="even"):
+        return Field(self, layout or self.cells, name, bc)
+
+    def new_velocity(self, name="velocity", wall="free-slip"):
+        return MACVelocity(self, name, wall)
+
+    def describe(self):
+        n = " x ".join(str(v) for v in self.n[: self.dim])
+        p = " x ".join(str(v) for v in self.proc_sizes)
+        return f"{n} cells of h = {self.h:g} on {self.comm.size} rank(s) ({p})"
+
+
+class Field:
+    """A scalar on one layout: a ghosted local array plus the PETSc vectors behind it.
+
+    `data` is the ghosted (z, y, x) array, `owned` the view of this rank's points. Kernels write
+    owned points; `update_ghosts()` then refreshes inter-rank and periodic ghosts (PETSc) and
+    fills wall ghosts by mirroring: "even" (Neumann), "odd" (zero on the wall) or a tuple of those
+    per axis. Wall-normal faces (on the wall itself) are mirrored about the wall face.
+    """
+
+    def __init__(self, grid, layout, name, bc="even"):
+        self.grid, self.layout, self.name = grid, layout, name
+        self.bc = (bc,) * 3 if isinstance(bc, str) else tuple(bc) + ("even",) * (3 - len(bc))
+        self.local = layout.da.createLocalVec()
+        self.data = self.local.getArray().reshape(layout.array_shape)
+        self.data[...] = 0.0
+        self.owned = self.data[layout.owned]
+
+    def update_ghosts(self):
+        self.layout.da.localToLocal(self.local, self.local)
+        self.fill_wall_ghosts()
+
+    def fill_wall_ghosts(self):
+        lay, g = self.layout, self.grid
+        for d in range(g.dim):
+            if g.periodic[d]:
+                continue
+            ax = 2 - d  # numpy axis of physical axis d
+            on_face = lay.stagger[d] == 0.0  # points sit on the walls
+            sign = -1.0 if self.bc[d] == "odd" else 1.0
+            lo_ghosts = -lay.ghost_start[d]  # ghost points below the lower wall
+            if lo_ghosts > 0:
+                first = lo_ghosts  # local index of global point 0
+                for k in range(1, lo_ghosts + 1):
+                    src = first + k if on_face else first + k - 1
+                    _copy_plane(self.data, ax, first - k, src, sign)
+                if on_face and self.bc[d] == "odd":
+                    _set_plane(self.data, ax, first, 0.0)
+            n_global = lay.global_shape[d]
+            end = lay.ghost_start[d] + lay.ghost_shape[d]
+            hi_ghosts = end - n_global
+            if hi_ghosts > 0:
+                last = n_global - 1 - lay.ghost_start[d]  # local index of the last global point
+                for k in range(1, hi_ghosts + 1):
+                    src = last - k if on_face else last - k + 1
+                    _copy_plane(self.data, ax, last + k, src, sign)
+                if on_face and self.bc[d] == "odd":
+                    _set_plane(self.data, ax, last, 0.0)
+
+    def to_global(self):
+        """A global PETSc Vec holding the owned values (for solvers and reductions)."""
+        vec = self.layout.da.createGlobalVec()
+        vec.getArray().reshape(self.layout.own_shape[::-1])[...] = self.owned
+        return vec
+
+    def sum(self, values=None):
+        """Global sum of `values` (default: the owned data)."""
+        local = float(np.sum(self.owned if values is None else values))
+        return self.grid.comm.allreduce(local)
+
+
+def _copy_plane(a, axis, dst, src, sign):
+    idx_d = [slice(None)] * 3
+    idx_s = [slice(None)] * 3
+    idx_d[axis], idx_s[axis] = dst, src
+    a[tuple(idx_d)] = sign * a[tuple(idx_s)]
+
+
+def _set_plane(a, axis, index, value):
+    idx = [slice(None)] * 3
+    idx[axis] = index
+    a[tuple(idx)] = value
+
+
+class MACVelocity:
+    """Staggered velocity: `components[d]` is a Field on `grid.faces[d]`.
+
+    `wall` sets the ghost rule of tangential components at walls: "free-slip" mirrors them
+    (even), "no-slip" negates them (odd). Normal components are odd about the wall face.
+    """
+
+    def __init__(self, grid, name="velocity", wall="free-slip"):
+        self.grid, self.name = grid, name
+        tangential = "odd" if wall == "no-slip" else "even"
+        self.components = []
+        for d in range(grid.dim):
+            bc = tuple("odd" if e == d else tangential for e in range(grid.dim))
+            self.components.append(Field(grid, grid.faces[d], f"{name}_{AXES[d]}", bc))
+
+    def __getitem__(self, d):
+        return self.components[d]
+
+    def arrays(self):
+        """Ghosted arrays (u, v, w) for kernels; in 2D w is a zero array of u's shape."""
+        arrays = [c.data for c in self.components]
+        if self.grid.dim == 2:
+            if not hasattr(self, "_zero_w"):
+                self._zero_w = np.zeros((1, 1, 1))
+            arrays.append(self._zero_w)
+        return tuple(arrays)
+
+    def update_ghosts(self):
+        for c in self.components:
+            c.update_ghosts()
+
+    def set_from(self, velocity_fn, t):
+        """Fill every face (ghosts included) from an analytic field u_d(X, Y, Z, t)."""
+        for d, c in enumerate(self.components):
+            X, Y, Z = self.grid.coordinates(c.layout)
+            c.data[...] = velocity_fn(d, X, Y, Z, t)
+
+    def cell_centered(self):
+        """Owned cell-centred velocity, shape (z, y, x, 3), for output (averages of faces)."""
+        g = self.grid
+        lay = g.cells
+        out = np.zeros(lay.own_shape[::-1] + (3,))
+        for d, c in enumerate(self.components):
+            ax = 2 - d
+            sl = list(c.layout.owned)
+            lo = sl[ax].start
+            n = lay.own_shape[d]
+            sl_lo, sl_hi = list(sl), list(sl)
+            sl_lo[ax] = slice(lo, lo + n)
+            sl_hi[ax] = slice(lo + 1, lo + n + 1)
+            out[..., d] = 0.5 * (c.data[tuple(sl_lo)] + c.data[tuple(sl_hi)])
+        return out
+
+    def max_component(self):
+        """Global max over axes and faces of |u_d|: it bounds a back-trace's reach per axis."""
+        local = max(float(np.abs(c.owned).max(initial=0.0)) for c in self.components)
+        return self.grid.comm.allreduce(local, op=_mpi_max())
+
+
+def _mpi_max():
+    from mpi4py import MPI
+
+    return MPI.MAX
