@@ -1,0 +1,24 @@
+"""Numba kernels. Import numba only through this package so the cache is set up first.
+
+numba's on-disk cache is not safe when several MPI ranks compile the same function at once,
+so each rank gets its own cache directory (unless the user chose one).
+"""
+
+import os
+
+
+def _rank():
+    for var in ("OMPI_COMM_WORLD_RANK", "PMI_RANK", "PMIX_RANK", "SLURM_PROCID"):
+        if var in os.environ:
+            return os.environ[var]
+    return "0"
+
+
+if "NUMBA_CACHE_DIR" not in os.environ:
+    root = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    os.environ["NUMBA_CACHE_DIR"] = os.path.join(root, "hybrid_mp", "numba", f"rank{_rank()}")
+os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+
+import numba  # noqa: E402
+
+jit = numba.njit(cache=True, nogil=True, fastmath=False)

@@ -1,0 +1,55 @@
+"""Shared test helpers. Parallel tests run a real `mpirun -n 2` subprocess with a timeout."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+MPI_ENV = {
+    "OMPI_ALLOW_RUN_AS_ROOT": "1",
+    "OMPI_ALLOW_RUN_AS_ROOT_CONFIRM": "1",
+    "OMPI_MCA_rmaps_base_oversubscribe": "1",
+    "OMP_NUM_THREADS": "1",
+    "NUMBA_NUM_THREADS": "1",
+}
+
+
+def run(args, nprocs=1, timeout=300, check=True, cwd=None):
+    """Run `python ARGS` (under mpirun -n NPROCS when NPROCS > 1); return CompletedProcess."""
+    env = dict(os.environ, **MPI_ENV)
+    cmd = [sys.executable, *map(str, args)]
+    if nprocs > 1:
+        cmd = ["mpirun", "-n", str(nprocs), *cmd]
+    try:
+        proc = subprocess.run(
+            cmd, env=env, cwd=cwd or ROOT, capture_output=True, text=True, timeout=timeout
+        )
+    except subprocess.TimeoutExpired as exc:
+        pytest.fail(f"timed out after {timeout}s (a hang?): {' '.join(cmd)}\n{exc.stdout}\n{exc.stderr}")
+    if check and proc.returncode != 0:
+        pytest.fail(f"exit {proc.returncode}: {' '.join(cmd)}\n{proc.stdout}\n{proc.stderr}")
+    return proc
+
+
+def run_hybrid(args, nprocs=1, timeout=300, check=True):
+    """Run the command line, `python -m hybrid_mp ARGS`."""
+    return run(["-m", "hybrid_mp", *args], nprocs=nprocs, timeout=timeout, check=check)
+
+
+@pytest.fixture
+def mpi_script(tmp_path):
+    """Write a script into tmp_path and return a runner for it: runner(nprocs) -> stdout."""
+
+    def make(source, name="script.py"):
+        path = tmp_path / name
+        path.write_text(source)
+
+        def runner(nprocs=2, timeout=300, args=()):
+            return run([path, *args], nprocs=nprocs, timeout=timeout).stdout
+
+        return runner
+
+    return make
