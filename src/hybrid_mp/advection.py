@@ -1,0 +1,165 @@
+"""Advection of cell scalars and of the MAC velocity: semi-Lagrangian, BFECC, MacCormack.
+
+- Semi-Lagrangian (Stam 1999): q^{n+1}(x) = q^n(x_b), x_b the RK2 (midpoint) back-trace of x in
+  the frozen velocity, q^n interpolated multilinearly. First order at fixed CFL.
+- BFECC (Kim et al. 2005): q_hat = SL(q, u); q_back = SL(q_hat, -u); q_corr = q + (q - q_back)/2;
+  q^{n+1} = SL(q_corr, u). Three SL passes, second order.
+- MacCormack (Selle et al. 2008): q^{n+1} = q_hat + (q - q_back)/2. Two passes, second order.
+- Limiter (default on for BFECC and MacCormack): where the second-order value leaves
+  [min, max] of the 2^d values of q^n that the forward SL interpolation at that point used,
+  the plain SL value q_hat is taken instead (Selle et al. 2008).
+
+Positions are clamped to the physical domain on walled axes; ghosts beyond walls hold the
+mirror images `Field.update_ghosts` puts there. A back-trace (midpoint and stencils included)
+must stay inside the rank's ghosted block: the kernels count the points where it does not, the
+count is summed over the ranks, and every rank raises SolverError together if it is non-zero.
+Build the grid with `Grid(..., ghost=ghost_width(cfl))` for the largest CFL number you use.
+"""
+
+import math
+
+import numpy as np
+
+from hybrid_mp.errors import SolverError, UsageError
+from hybrid_mp.kernels import advect as K
+
+SCHEMES = ("semi-lagrangian", "bfecc", "maccormack")
+
+
+def ghost_width(cfl):
+    """DMDA ghost width a back-trace of CFL number `cfl` (max_d |u_d| dt / h) needs.
+
+    The trace moves at most ceil(cfl) cells per axis; the interpolation stencil needs one more
+    point, and the half-cell stagger between velocity components one more (kept as margin).
+    """
+    cfl = abs(float(cfl))
+    if not math.isfinite(cfl):
+        raise UsageError(f"CFL number {cfl} is not finite")
+    return int(math.ceil(cfl)) + 2
+
+
+class _Geometry:
+    """Kernel arguments for advecting arrays of one layout in a velocity: offsets, bounds."""
+
+    def __init__(self, grid, layout):
+        off = lambda lay: np.array(  # noqa: E731  local index -> global cell coordinate offset
+            [lay.ghost_start[d] + lay.stagger[d] for d in range(3)], dtype=float
+        )
+        oq = off(layout)
+        self.dv = np.zeros((3, 3))
+        for c in range(grid.dim):
+            self.dv[c] = oq - off(grid.faces[c])
+        self.lo = np.full(3, -np.inf)
+        self.hi = np.full(3, np.inf)
+        for d in range(grid.dim):
+            if not grid.periodic[d]:
+                self.lo[d] = 0.0 - oq[d]
+                self.hi[d] = grid.n[d] - oq[d]
+        o, n = layout.owned_offset, layout.own_shape
+        self.own = np.array([o[0], o[0] + n[0], o[1], o[1] + n[1], o[2], o[2] + n[2]], dtype=np.int64)
+        self.points = int(np.prod(n))
+
+
+class Advector:
+    """Advects fields in a frozen MAC velocity with one scheme; reusable across steps.
+
+    `stats` holds figures of the last call: points, limited (points where the limiter fell
+    back to SL), limited_fraction, scheme.
+    """
+
+    def __init__(self, grid, scheme="bfecc", limiter=True):
+        if scheme not in SCHEMES:
+            raise UsageError(f"advection scheme {scheme!r} is unknown; allowed: {', '.join(SCHEMES)}")
+        self.grid, self.scheme, self.limiter = grid, scheme, bool(limiter)
+        self.stats = {}
+        self._geometry = {}
+        self._temps = {}
+        self._dim3 = grid.dim == 3
+
+    # -- public ------------------------------------------------------------------------------
+    def advect_scalar(self, field, velocity, dt):
+        """Advect `field` (on any layout of this grid, usually grid.cells) in place over dt."""
+        result, counts = self._advect(field, velocity, dt, 0)
+        self._finish(counts, velocity, dt)
+        field.owned[...] = result.owned
+        field.update_ghosts()
+
+    def advect_velocity(self, velocity, dt):
+        """Self-advect every MAC component, each traced in the old (frozen) velocity."""
+        counts = np.zeros(3, dtype=np.int64)
+        results = []
+        for d, comp in enumerate(velocity.components):
+            result, c = self._advect(comp, velocity, dt, d)
+            counts += c
+            results.append(result)
+        self._finish(counts, velocity, dt)
+        for comp, result in zip(velocity.components, results):
+            comp.owned[...] = result.owned
+            comp.update_ghosts()
+
+    # -- internals ---------------------------------------------------------------------------
+    def _geom(self, layout):
+        key = id(layout)
+        if key not in self._geometry:
+            self._geometry[key] = (layout, _Geometry(self.grid, layout))
+        return self._geometry[key][1]
+
+    def _scratch(self, field, slot):
+        """Two scratch Fields on `field`'s layout (slot: one pair per velocity component)."""
+        key = (id(field.layout), slot)
+        if key not in self._temps:
+            self._temps[key] = tuple(
+                self.grid.new_field(f"advect_tmp{n}", field.layout, field.bc) for n in range(2)
+            )
+        pair = self._temps[key]
+        for t in pair:
+            t.bc = field.bc  # ghosts are mirrored with the advected field's own rule
+        return pair
+
+    def _advect(self, field, velocity, dt, slot):
+        """Run the scheme on `field`; returns (result Field with owned values, counts)."""
+        g = self._geom(field.layout)
+        a, b = self._scratch(field, slot)
+        u, v, w = velocity.arrays()
+        s = float(dt) / self.grid.h
+        q = field.data
+        args = (g.dv, g.lo, g.hi, g.own, self._dim3)
+        outside = limited = 0
+        if self.scheme == "semi-lagrangian":
+            outside += K.sl_pass(q, a.data, u, v, w, s, *args, q, 1.0, 0.0)
+        elif self.scheme == "bfecc":
+            outside += K.sl_pass(q, a.data, u, v, w, s, *args, q, 1.0, 0.0)  # q_hat -> a
+            a.update_ghosts()
+            outside += K.sl_pass(a.data, b.data, u, v, w, -s, *args, q, -0.5, 1.5)  # q_corr -> b
+            b.update_ghosts()
+            o, n = K.limited_pass(b.data, a.data, u, v, w, s, *args, q, a.data, self.limiter)
+            outside, limited = outside + o, n
+        else:  # maccormack
+            outside += K.sl_pass(q, a.data, u, v, w, s, *args, q, 1.0, 0.0)  # q_hat -> a
+            a.update_ghosts()
+            o, n = K.maccormack_pass(a.data, b.data, u, v, w, s, *args, q, self.limiter)
+            outside, limited = outside + o, n
+            a = b
+        return a, np.array([outside, limited, g.points], dtype=np.int64)
+
+    def _finish(self, counts, velocity, dt):
+        """Sum the counts over the ranks; every rank raises together if a trace left a block."""
+        from mpi4py import MPI
+
+        total = np.zeros_like(counts)
+        self.grid.comm.Allreduce(counts, total, op=MPI.SUM)
+        outside, limited, points = (int(x) for x in total)
+        if outside:
+            cfl = velocity.max_component() * abs(float(dt)) / self.grid.h
+            need = ghost_width(cfl) if math.isfinite(cfl) else "?"
+            raise SolverError(
+                f"advection back-trace left the ghost block at {outside} point(s): CFL {cfl:.3g} "
+                f"(max |u_d| dt / h) needs ghost width {need}, the grid has {self.grid.ghost}; "
+                f"reduce dt or build the Grid with ghost=ghost_width(cfl)"
+            )
+        self.stats = {
+            "scheme": self.scheme,
+            "points": points,
+            "limited": limited,
+            "limited_fraction": limited / points if points else 0.0,
+        }

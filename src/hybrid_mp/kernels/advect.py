@@ -1,0 +1,206 @@
+"""Numba kernels of the semi-Lagrangian family (SL, BFECC, MacCormack, Selle limiter).
+
+Coordinates: every kernel works in the *local index space of the advected array* `q`
+(ghosted block, units of cells): the point q[k, j, i] sits at (x, y, z) = (i, j, k). A velocity
+component c lives at an offset: its local index of that same point is (x, y, z) + dv[c]
+(dv in {0, +-1/2} per axis, from the staggers). `lo`/`hi` are the physical domain's bounds in
+the same coordinates on walled axes (-inf/+inf on periodic axes, where the ghost block holds
+the periodic images). `s = dt / h` (negative for the backward BFECC/MacCormack pass).
+
+Back-trace: RK2 midpoint, x_mid = x - s/2 u(x), x_b = x - s u(x_mid), both clamped to the
+domain. Interpolation is multilinear: trilinear, or bilinear when the array is one layer thick
+(2D). Every interpolation checks that its whole stencil is inside the ghosted block; a point
+whose trace needs anything outside is counted (`outside`) and gets a harmless value. The
+check is written so that a NaN position also counts as outside (no out-of-bounds read).
+
+Kernels loop k, j, i over the owned block given by `own = (i0, i1, j0, j1, k0, k1)` and
+allocate nothing.
+"""
+
+from hybrid_mp.kernels import jit
+
+
+@jit
+def _stencil(nz, ny, nx, x, y, z):
+    """Base index and fractions of the multilinear stencil at (x, y, z); ok=False if outside."""
+    if not (x >= 0.0 and x <= nx - 1.0 and y >= 0.0 and y <= ny - 1.0):
+        return 0, 0, 0, 0.0, 0.0, 0.0, False
+    i = min(int(x), nx - 2)
+    j = min(int(y), ny - 2)
+    if nz == 1:
+        return i, j, 0, x - i, y - j, 0.0, True
+    if not (z >= 0.0 and z <= nz - 1.0):
+        return 0, 0, 0, 0.0, 0.0, 0.0, False
+    k = min(int(z), nz - 2)
+    return i, j, k, x - i, y - j, z - k, True
+
+
+@jit
+def _interp_at(a, i, j, k, fx, fy, fz):
+    """Multilinear value of `a` on the stencil (i, j, k) + {0,1}^d with fractions (fx, fy, fz)."""
+    c00 = a[k, j, i] + fx * (a[k, j, i + 1] - a[k, j, i])
+    c10 = a[k, j + 1, i] + fx * (a[k, j + 1, i + 1] - a[k, j + 1, i])
+    c0 = c00 + fy * (c10 - c00)
+    if a.shape[0] == 1:
+        return c0
+    c01 = a[k + 1, j, i] + fx * (a[k + 1, j, i + 1] - a[k + 1, j, i])
+    c11 = a[k + 1, j + 1, i] + fx * (a[k + 1, j + 1, i + 1] - a[k + 1, j + 1, i])
+    c1 = c01 + fy * (c11 - c01)
+    return c0 + fz * (c1 - c0)
+
+
+@jit
+def _minmax_at(a, i, j, k):
+    """Min and max of `a` over the 2^d stencil points at base (i, j, k)."""
+    lo = min(min(a[k, j, i], a[k, j, i + 1]), min(a[k, j + 1, i], a[k, j + 1, i + 1]))
+    hi = max(max(a[k, j, i], a[k, j, i + 1]), max(a[k, j + 1, i], a[k, j + 1, i + 1]))
+    if a.shape[0] > 1:
+        lo = min(lo, min(min(a[k + 1, j, i], a[k + 1, j, i + 1]),
+                         min(a[k + 1, j + 1, i], a[k + 1, j + 1, i + 1])))
+        hi = max(hi, max(max(a[k + 1, j, i], a[k + 1, j, i + 1]),
+                         max(a[k + 1, j + 1, i], a[k + 1, j + 1, i + 1])))
+    return lo, hi
+
+
+@jit
+def _lerp(a, x, y, z):
+    i, j, k, fx, fy, fz, ok = _stencil(a.shape[0], a.shape[1], a.shape[2], x, y, z)
+    if not ok:
+        return 0.0, False
+    return _interp_at(a, i, j, k, fx, fy, fz), True
+
+
+@jit
+def _velocity(u, v, w, x, y, z, d, dim3):
+    """Velocity (u, v, w) at q-local (x, y, z); d holds the per-component offsets dv."""
+    ux, ok1 = _lerp(u, x + d[0], y + d[1], z + d[2])
+    uy, ok2 = _lerp(v, x + d[3], y + d[4], z + d[5])
+    uz, ok3 = 0.0, True
+    if dim3:
+        uz, ok3 = _lerp(w, x + d[6], y + d[7], z + d[8])
+    return ux, uy, uz, ok1 and ok2 and ok3
+
+
+@jit
+def _trace(u, v, w, x, y, z, s, d, b, dim3):
+    """RK2 (midpoint) back-trace from (x, y, z) over s = dt/h, clamped to the box b."""
+    ux, uy, uz, ok1 = _velocity(u, v, w, x, y, z, d, dim3)
+    hs = 0.5 * s
+    mx = min(max(x - hs * ux, b[0]), b[1])
+    my = min(max(y - hs * uy, b[2]), b[3])
+    mz = min(max(z - hs * uz, b[4]), b[5])
+    ux, uy, uz, ok2 = _velocity(u, v, w, mx, my, mz, d, dim3)
+    bx = min(max(x - s * ux, b[0]), b[1])
+    by = min(max(y - s * uy, b[2]), b[3])
+    bz = min(max(z - s * uz, b[4]), b[5])
+    return bx, by, bz, ok1 and ok2
+
+
+def _unpack(dv, lo, hi):
+    return (
+        (dv[0, 0], dv[0, 1], dv[0, 2], dv[1, 0], dv[1, 1], dv[1, 2], dv[2, 0], dv[2, 1], dv[2, 2]),
+        (lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]),
+    )
+
+
+_unpack = jit(_unpack)
+
+
+@jit
+def sl_pass(src, dst, u, v, w, s, dv, lo, hi, own, dim3, a1, c_src, c_a1):
+    """dst = c_src * SL(src; s) + c_a1 * a1 at every owned point; returns the `outside` count.
+
+    SL: c_src = 1, c_a1 = 0. BFECC backward pass fused with the correction:
+    src = q_hat, s = -dt/h, c_src = -1/2, a1 = q^n, c_a1 = 3/2 gives q_corr directly.
+    """
+    d, b = _unpack(dv, lo, hi)
+    nz, ny, nx = src.shape
+    use_a1 = c_a1 != 0.0
+    outside = 0
+    for k in range(own[4], own[5]):
+        for j in range(own[2], own[3]):
+            for i in range(own[0], own[1]):
+                x, y, z = float(i), float(j), float(k)
+                bx, by, bz, ok = _trace(u, v, w, x, y, z, s, d, b, dim3)
+                si, sj, sk, fx, fy, fz, ok2 = _stencil(nz, ny, nx, bx, by, bz)
+                if ok and ok2:
+                    val = _interp_at(src, si, sj, sk, fx, fy, fz)
+                else:
+                    outside += 1
+                    val = src[k, j, i]
+                val *= c_src
+                if use_a1:
+                    val += c_a1 * a1[k, j, i]
+                dst[k, j, i] = val
+    return outside
+
+
+@jit
+def limited_pass(src, dst, u, v, w, s, dv, lo, hi, own, dim3, qn, qhat, limit):
+    """BFECC final pass: dst = SL(src = q_corr; s), limited against q^n's stencil -> q_hat.
+
+    Where the value leaves [min, max] of the q^n values on the same interpolation stencil, the
+    plain SL value q_hat is used instead (Selle et al. 2008). dst may be qhat itself.
+    Returns (outside, limited).
+    """
+    d, b = _unpack(dv, lo, hi)
+    nz, ny, nx = src.shape
+    outside = 0
+    limited = 0
+    for k in range(own[4], own[5]):
+        for j in range(own[2], own[3]):
+            for i in range(own[0], own[1]):
+                x, y, z = float(i), float(j), float(k)
+                bx, by, bz, ok = _trace(u, v, w, x, y, z, s, d, b, dim3)
+                si, sj, sk, fx, fy, fz, ok2 = _stencil(nz, ny, nx, bx, by, bz)
+                if ok and ok2:
+                    val = _interp_at(src, si, sj, sk, fx, fy, fz)
+                    if limit:
+                        qlo, qhi = _minmax_at(qn, si, sj, sk)
+                        if val < qlo or val > qhi:
+                            val = qhat[k, j, i]
+                            limited += 1
+                else:
+                    outside += 1
+                    val = qhat[k, j, i]
+                dst[k, j, i] = val
+    return outside, limited
+
+
+@jit
+def maccormack_pass(qhat, dst, u, v, w, s, dv, lo, hi, own, dim3, qn, limit):
+    """MacCormack: dst = q_hat + (q^n - SL(q_hat; -s)) / 2, limited as in `limited_pass`.
+
+    The limiter's stencil is that of the forward trace (recomputed here, identical to the first
+    pass), so no min/max arrays are stored. Returns (outside, limited).
+    """
+    d, b = _unpack(dv, lo, hi)
+    nz, ny, nx = qhat.shape
+    outside = 0
+    limited = 0
+    for k in range(own[4], own[5]):
+        for j in range(own[2], own[3]):
+            for i in range(own[0], own[1]):
+                x, y, z = float(i), float(j), float(k)
+                here = qhat[k, j, i]
+                bx, by, bz, ok = _trace(u, v, w, x, y, z, -s, d, b, dim3)
+                si, sj, sk, fx, fy, fz, ok2 = _stencil(nz, ny, nx, bx, by, bz)
+                if not (ok and ok2):
+                    outside += 1
+                    dst[k, j, i] = here
+                    continue
+                val = here + 0.5 * (qn[k, j, i] - _interp_at(qhat, si, sj, sk, fx, fy, fz))
+                if limit:
+                    bx, by, bz, ok = _trace(u, v, w, x, y, z, s, d, b, dim3)
+                    si, sj, sk, fx, fy, fz, ok2 = _stencil(nz, ny, nx, bx, by, bz)
+                    if ok and ok2:
+                        qlo, qhi = _minmax_at(qn, si, sj, sk)
+                        if val < qlo or val > qhi:
+                            val = here
+                            limited += 1
+                    else:
+                        outside += 1
+                        val = here
+                dst[k, j, i] = val
+    return outside, limited
+
