@@ -1,0 +1,28 @@
+# hybrid_mp: `make demo` runs the default scene on 2 ranks, `make test` runs the tests.
+# Both set everything up first (Debian packages and the venv in .venv; idempotent).
+PY := .venv/bin/python
+NP ?= 2
+DEMO_SCENE ?= deformation
+DEMO_ARGS ?= --set grid.resolution=64
+# Open MPI refuses to run as root without these; harmless otherwise.
+export OMPI_ALLOW_RUN_AS_ROOT := 1
+export OMPI_ALLOW_RUN_AS_ROOT_CONFIRM := 1
+export OMP_NUM_THREADS := 1
+
+.PHONY: setup demo test bench clean
+
+setup:
+	@bash scripts/setup.sh
+
+demo: setup
+	mpirun -n $(NP) $(PY) -m hybrid_mp $(DEMO_SCENE) $(DEMO_ARGS) --overwrite
+
+test: setup
+	$(PY) -m pytest -q
+
+bench: setup
+	$(PY) bench/bench_advection.py
+	mpirun -n 2 $(PY) bench/bench_advection.py
+
+clean:
+	rm -rf output .pytest_cache

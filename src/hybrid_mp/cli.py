@@ -1,0 +1,128 @@
+"""The command line: `hybrid-mp SCENE [options] [PETSc options]`, also `python -m hybrid_mp`.
+
+GNU-style options are ours; single-dash options (`-log_view`, `-pressure_ksp_monitor`) go to
+PETSc's options database. Bad input of any kind ends in one line on stderr and exit status 2.
+"""
+
+import argparse
+import difflib
+import os
+import sys
+
+from hybrid_mp.errors import SolverError, UsageError
+
+PROG = "hybrid-mp"
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # argparse prints usage and exits; we want one line and status 2
+        raise UsageError(message)
+
+
+def _parser():
+    p = _Parser(
+        prog=PROG, allow_abbrev=False,
+        description="Simulate water with air bubbles at every scale on PETSc and MPI.",
+        epilog="Single-dash options (e.g. -log_view) are passed to PETSc. "
+               "Run in parallel with: mpirun -n 2 python -m hybrid_mp SCENE",
+    )
+    p.add_argument("scene", nargs="?", help="a scene name (see --list) or a scene .toml file")
+    p.add_argument("--list", action="store_true", help="list the scenes and exit")
+    p.add_argument("--output", metavar="DIR", help="output directory (default: output/SCENE)")
+    p.add_argument("--config", metavar="FILE", action="append", default=[],
+                   help="TOML file of overrides (repeatable, applied in order)")
+    p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="sets",
+                   help="override one key, e.g. --set grid.resolution=64 (repeatable)")
+    p.add_argument("--t-end", type=float, metavar="T", help="simulated end time (time.t_end)")
+    p.add_argument("--steps", type=int, metavar="N", help="stop after N steps of this run")
+    p.add_argument("--frames", type=int, metavar="N", help="output frames over the run (output.frames)")
+    p.add_argument("--interval", type=float, metavar="T",
+                   help="simulated time between frames (output.interval)")
+    p.add_argument("--checkpoint-every", type=int, metavar="K",
+                   help="checkpoint every K frames (output.checkpoint_every); always at the end")
+    p.add_argument("--restart", metavar="PATH",
+                   help="resume from a run directory's latest checkpoint or from a checkpoint file")
+    p.add_argument("--show-config", action="store_true",
+                   help="print the fully resolved config as TOML and exit")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing run in DIR")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--version", action="store_true", help="print versions and exit")
+    return p
+
+
+def split_petsc_args(extras):
+    """Leftover arguments are PETSc options (single dash) and their values; anything else is bad."""
+    known = [a for action in _parser()._actions for a in action.option_strings]
+    petsc_args = []
+    for i, arg in enumerate(extras):
+        if arg.startswith("--"):
+            name = arg.split("=", 1)[0]
+            match = difflib.get_close_matches(name, known, n=1, cutoff=0.6)
+            hint = f"; did you mean {match[0]}?" if match else ""
+            raise UsageError(f"unknown option {name}{hint} (PETSc options take a single dash)")
+        if not arg.startswith("-") and not (i > 0 and extras[i - 1].startswith("-")):
+            raise UsageError(f"unexpected argument '{arg}'")
+        petsc_args.append(arg)
+    return petsc_args
+
+
+def _rank():
+    if "mpi4py.MPI" in sys.modules:
+        return sys.modules["mpi4py.MPI"].COMM_WORLD.rank
+    return 0
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
+    try:
+        return _main(argv)
+    except (UsageError, SolverError) as exc:
+        if _rank() == 0:
+            kind = "error" if isinstance(exc, UsageError) else "solver error"
+            print(f"{PROG}: {kind}: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+def _main(argv):
+    args, extras = _parser().parse_known_args(argv)
+    petsc_args = split_petsc_args(extras)
+    if args.list:
+        from hybrid_mp.scenes import describe_scenes
+
+        print("\n".join(describe_scenes()))
+        return 0
+    from hybrid_mp.stack import init_petsc
+
+    init_petsc(petsc_args)
+    if args.version:
+        from hybrid_mp.stack import versions
+
+        if _rank() == 0:
+            print("\n".join(f"{k} {v}" for k, v in versions().items()))
+        return 0
+    if not args.scene and not args.restart:
+        raise UsageError("no scene given: name one (see --list) or pass --restart DIR")
+
+    from hybrid_mp import driver
+
+    restart = driver.find_restart(args.restart) if args.restart else None
+    config = driver.resolve_config(args, restart)
+    if args.show_config:
+        if _rank() == 0:
+            from hybrid_mp.config import dumps
+
+            print(dumps(config), end="")
+        return 0
+    outdir = args.output or (driver.restart_directory(restart) if restart
+                             else os.path.join("output", config["scene"]["name"]))
+    driver.prepare_output(outdir, overwrite=args.overwrite,
+                          continuing=restart is not None and
+                          os.path.abspath(outdir) == os.path.abspath(driver.restart_directory(restart)))
+    sim, hint = driver.build(config, outdir, restart=restart, quiet=args.quiet, max_steps=args.steps)
+    sim.run()
+    if _rank() == 0 and not args.quiet:
+        print(f"output in {outdir}; {hint}")
+    return 0
+

@@ -1,0 +1,270 @@
+"""Run configuration: a cascade of package defaults, the scene file, --config, --set and flags.
+
+A config is a nested dict {section: {key: value}} of plain TOML values. Every key has a `Param`
+in the schema (type, range, allowed values, one line of help); the schema of the `initial` and
+`velocity` sections depends on the shape and field chosen there (see `hybrid_mp.registry`).
+Anything not in the schema is refused with a one-line `UsageError` naming the key and the
+closest valid one.
+"""
+
+import difflib
+import math
+import tomllib
+from dataclasses import dataclass
+
+from hybrid_mp.errors import UsageError
+
+BOUNDARY_KINDS = ("free-slip", "no-slip", "periodic")
+FACES = ("x_lower", "x_upper", "y_lower", "y_upper", "z_lower", "z_upper")
+
+
+@dataclass(frozen=True)
+class Param:
+    default: object
+    kind: str  # "float", "int", "bool", "str", "floats"
+    doc: str
+    low: float = None
+    high: float = None
+    choices: tuple = None
+    lengths: tuple = None  # allowed lengths of a "floats" list
+    low_open: bool = False  # low itself excluded
+
+    def check(self, key, value):
+        """Return `value` coerced to this parameter's type, or raise UsageError."""
+        kind = self.kind
+        if kind == "bool":
+            if not isinstance(value, bool):
+                raise UsageError(f"{key} = {_show(value)}: expected true or false")
+            return value
+        if kind == "str":
+            if not isinstance(value, str):
+                raise UsageError(f"{key} = {_show(value)}: expected a string")
+            if self.choices and value not in self.choices:
+                hint = _closest(value, self.choices)
+                raise UsageError(
+                    f"{key} = {_show(value)} is not allowed{hint}; allowed: {', '.join(self.choices)}"
+                )
+            return value
+        if kind == "floats":
+            if not isinstance(value, list) or not all(_is_number(v) for v in value):
+                raise UsageError(f"{key} = {_show(value)}: expected a list of numbers")
+            if self.lengths and len(value) not in self.lengths:
+                allowed = " or ".join(str(n) for n in self.lengths)
+                raise UsageError(f"{key} = {_show(value)}: expected {allowed} numbers")
+            for v in value:
+                self._check_range(key, float(v), value)
+            return [float(v) for v in value]
+        raw = value
+        if kind == "int":
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise UsageError(f"{key} = {_show(value)}: expected a whole number")
+        elif kind == "float":
+            if not _is_number(value):
+                raise UsageError(f"{key} = {_show(value)}: expected a number")
+            value = float(value)
+            if not math.isfinite(value):
+                raise UsageError(f"{key} = {_show(value)}: expected a finite number")
+        self._check_range(key, value, raw)
+        return value
+
+    def _check_range(self, key, v, shown):
+        too_low = self.low is not None and (v <= self.low if self.low_open else v < self.low)
+        too_high = self.high is not None and v > self.high
+        if too_low or too_high:
+            lo = "" if self.low is None else f"{'>' if self.low_open else '>='} {self.low:g}"
+            hi = "" if self.high is None else f"<= {self.high:g}"
+            rng = " and ".join(s for s in (lo, hi) if s)
+            raise UsageError(f"{key} = {_show(shown)} is out of range; allowed: {rng}")
+
+    def describe(self):
+        if self.choices:
+            return f"{self.doc} ({' | '.join(self.choices)})"
+        return self.doc
+
+
+def _is_number(v):
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _show(value):
+    return dump_value(value) if isinstance(value, (bool, int, float, str, list)) else repr(value)
+
+
+def _closest(word, candidates):
+    match = difflib.get_close_matches(word, list(candidates), n=1, cutoff=0.6)
+    return f" (did you mean '{match[0]}'?)" if match else ""
+
+
+def base_schema():
+    """The schema of every section but the registry-driven parameters of initial and velocity."""
+    from hybrid_mp.advection import SCHEMES
+    from hybrid_mp.registry import INITIAL_CONDITIONS, VELOCITY_FIELDS
+
+    boundary = {
+        face: Param("free-slip", "str", f"boundary condition on the {face.replace('_', ' ')} face",
+                    choices=BOUNDARY_KINDS)
+        for face in FACES
+    }
+    return {
+        "scene": {
+            "name": Param("", "str", "scene name (informational)"),
+            "description": Param("", "str", "one line shown by --list"),
+        },
+        "domain": {
+            "size": Param([1.0, 1.0], "floats", "box side lengths; 2 entries for 2D, 3 for 3D",
+                          low=0.0, low_open=True, lengths=(2, 3)),
+            "origin": Param([], "floats", "lower corner of the box (default: zeros)",
+                            lengths=(0, 2, 3)),
+        },
+        "grid": {
+            "resolution": Param(64, "int", "cells along the domain's largest side (cubic cells)",
+                                low=4, high=8192),
+        },
+        "boundary": boundary,
+        "initial": {
+            "shape": Param("sphere", "str", "initial level set (registry name)",
+                           choices=tuple(INITIAL_CONDITIONS)),
+        },
+        "velocity": {
+            "field": Param("zero", "str", "prescribed velocity field (registry name)",
+                           choices=tuple(VELOCITY_FIELDS)),
+        },
+        "time": {
+            "t_end": Param(1.0, "float", "simulated end time", low=0.0, low_open=True),
+            "cfl": Param(1.0, "float", "advective CFL number (cells a back-trace may cross)",
+                         low=0.0, high=4.0, low_open=True),
+        },
+        "advection": {
+            "scheme": Param("bfecc", "str", "advection scheme", choices=SCHEMES),
+            "limiter": Param(True, "bool", "revert to first order where new extrema would appear"),
+        },
+        "levelset": {
+            "reinit_every": Param(1, "int", "reinitialise phi every N steps (0: never)", low=0),
+            "reinit_band": Param(0.0, "float", "distances needed within this many cells of the "
+                                 "interface (0: whole domain)", low=0.0),
+        },
+        "output": {
+            "frames": Param(20, "int", "output frames over [0, t_end] (besides frame 0)", low=1),
+            "interval": Param(0.0, "float", "simulated time between frames (0: t_end / frames)",
+                              low=0.0),
+            "checkpoint_every": Param(0, "int", "checkpoint every K frames (0: only at the end)",
+                                      low=0),
+            "progress_seconds": Param(2.0, "float", "wall seconds between progress lines",
+                                      low=0.0),
+        },
+    }
+
+
+def full_schema(config):
+    """The schema with the parameters of the chosen initial shape and velocity field."""
+    from hybrid_mp.registry import INITIAL_CONDITIONS, VELOCITY_FIELDS
+
+    schema = base_schema()
+    shape = config.get("initial", {}).get("shape", schema["initial"]["shape"].default)
+    field = config.get("velocity", {}).get("field", schema["velocity"]["field"].default)
+    schema["initial"]["shape"].check("initial.shape", shape)
+    schema["velocity"]["field"].check("velocity.field", field)
+    schema["initial"].update(INITIAL_CONDITIONS[shape].params)
+    schema["velocity"].update(VELOCITY_FIELDS[field].params)
+    return schema
+
+
+def defaults(schema):
+    return {sec: {k: p.default for k, p in params.items()} for sec, params in schema.items()}
+
+
+def merge(base, override, origin):
+    """Deep-merge `override` into a copy of `base`; `origin` names the source in errors."""
+    out = {sec: dict(vals) for sec, vals in base.items()}
+    if not isinstance(override, dict):
+        raise UsageError(f"{origin}: expected TOML tables")
+    for sec, vals in override.items():
+        if not isinstance(vals, dict):
+            raise UsageError(f"{origin}: '{sec}' must be a table [{sec}], not a value")
+        out.setdefault(sec, {}).update(vals)
+    return out
+
+
+def validate(config):
+    """Check every key and value; return the config with every default filled in and coerced."""
+    schema = full_schema(config)
+    known = {f"{s}.{k}" for s, ps in schema.items() for k in ps}
+    for sec, vals in config.items():
+        if sec not in schema:
+            raise UsageError(f"unknown section [{sec}]{_closest(sec, schema)}; "
+                             f"allowed: {', '.join(schema)}")
+        for key in vals:
+            if key not in schema[sec]:
+                full = f"{sec}.{key}"
+                raise UsageError(f"unknown key {full}{_closest(full, known)}")
+    resolved = defaults(schema)
+    for sec, vals in config.items():
+        for key, value in vals.items():
+            resolved[sec][key] = schema[sec][key].check(f"{sec}.{key}", value)
+    _check_consistency(resolved)
+    return resolved
+
+
+def _check_consistency(cfg):
+    dim = len(cfg["domain"]["size"])
+    origin = cfg["domain"]["origin"]
+    if origin and len(origin) != dim:
+        raise UsageError(f"domain.origin has {len(origin)} entries but domain.size has {dim}")
+    for d, axis in enumerate("xyz"[:dim]):
+        lo, hi = cfg["boundary"][f"{axis}_lower"], cfg["boundary"][f"{axis}_upper"]
+        if (lo == "periodic") != (hi == "periodic"):
+            raise UsageError(f"boundary.{axis}_lower = '{lo}' and boundary.{axis}_upper = '{hi}': "
+                             "periodic must be set on both faces of an axis")
+    if cfg["output"]["interval"] > cfg["time"]["t_end"]:
+        raise UsageError(f"output.interval = {cfg['output']['interval']:g} exceeds "
+                         f"time.t_end = {cfg['time']['t_end']:g}")
+
+
+def parse_assignment(text):
+    """'grid.resolution=64' -> ('grid', 'resolution', 64). Values are TOML; bare words are strings."""
+    if "=" not in text:
+        raise UsageError(f"--set {text}: expected KEY=VALUE, e.g. grid.resolution=64")
+    key, raw = (s.strip() for s in text.split("=", 1))
+    if key.count(".") != 1 or not all(key.split(".")):
+        raise UsageError(f"--set {text}: the key must be SECTION.NAME, e.g. grid.resolution")
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    sec, name = key.split(".")
+    return sec, name, value
+
+
+def load_toml(path, what):
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError:
+        raise UsageError(f"{what} {path}: no such file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise UsageError(f"{what} {path}: not valid TOML ({exc})") from None
+    except OSError as exc:
+        raise UsageError(f"{what} {path}: {exc.strerror}") from None
+
+
+# -- TOML writing (tomllib only reads) --------------------------------------------------------
+def dump_value(v):
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return repr(v) if math.isfinite(v) else ("nan" if v != v else ("inf" if v > 0 else "-inf"))
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(dump_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} as TOML")
+
+
+def dumps(config, header=""):
+    lines = [f"# {line}" for line in header.splitlines()]
+    for sec, vals in config.items():
+        lines += ["", f"[{sec}]"]
+        lines += [f"{k} = {dump_value(v)}" for k, v in vals.items()]
+    return "\n".join(lines).lstrip("\n") + "\n"

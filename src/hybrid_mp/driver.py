@@ -1,0 +1,169 @@
+"""Assemble a run from a resolved config: grid, stages, schedules; restart and output folders.
+
+The command line and the tests both build runs through `build`, so there is one way to do it.
+"""
+
+import os
+import shutil
+
+from hybrid_mp import config as cfg
+from hybrid_mp.errors import UsageError
+from hybrid_mp.stack import mpi
+
+RUN_FILES = ("diagnostics.csv", "config.toml")
+RUN_DIRS = ("frames", "checkpoints")
+
+
+def _collective(fn, *args):
+    """Run a filesystem check on rank 0 and raise its UsageError on every rank (no hang)."""
+    comm = mpi().COMM_WORLD
+    result, message = None, None
+    if comm.rank == 0:
+        try:
+            result = fn(*args)
+        except UsageError as exc:
+            message = str(exc)
+    result, message = comm.bcast((result, message), root=0)
+    if message is not None:
+        raise UsageError(message)
+    return result
+
+
+def find_restart(path):
+    """The checkpoint file that `--restart PATH` names (a file, or a run directory's latest)."""
+    from hybrid_mp.checkpoint import latest_checkpoint
+
+    def find():
+        if os.path.isfile(path):
+            return path
+        if os.path.isdir(path):
+            found = latest_checkpoint(path)
+            if found is None:
+                raise UsageError(f"--restart {path}: no checkpoint in {path}/checkpoints")
+            return found
+        raise UsageError(f"--restart {path}: no such file or directory")
+
+    return _collective(find)
+
+
+def restart_directory(checkpoint_path):
+    """The run directory a checkpoint belongs to (DIR/checkpoints/checkpoint_N.h5 -> DIR)."""
+    parent = os.path.dirname(os.path.abspath(checkpoint_path))
+    return os.path.dirname(parent) if os.path.basename(parent) == "checkpoints" else parent
+
+
+def resolve_config(args, restart=None):
+    """Package defaults <- scene (or checkpoint's config) <- --config files <- --set <- flags."""
+    if restart is not None:
+        from hybrid_mp.checkpoint import checkpoint_meta
+
+        base = _toml(checkpoint_meta(restart)["config"], f"checkpoint {restart}")
+        if args.scene:
+            raise UsageError("give either a scene or --restart, not both "
+                             "(a restart takes its scene from the checkpoint)")
+    else:
+        from hybrid_mp.scenes import load_scene
+
+        base = load_scene(args.scene)
+    merged = base
+    for path in args.config:
+        merged = cfg.merge(merged, cfg.load_toml(path, "--config"), f"--config {path}")
+    for text in args.sets:
+        sec, key, value = cfg.parse_assignment(text)
+        merged = cfg.merge(merged, {sec: {key: value}}, f"--set {text}")
+    flags = {("time", "t_end"): args.t_end, ("output", "frames"): args.frames,
+             ("output", "interval"): args.interval,
+             ("output", "checkpoint_every"): args.checkpoint_every}
+    for (sec, key), value in flags.items():
+        if value is not None:
+            merged = cfg.merge(merged, {sec: {key: value}}, f"--{key}")
+    if args.steps is not None and args.steps < 1:
+        raise UsageError(f"--steps {args.steps}: expected a whole number >= 1")
+    return cfg.validate(merged)
+
+
+def _toml(text, what):
+    import tomllib
+
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise UsageError(f"{what}: its config is not valid TOML ({exc})") from None
+
+
+def prepare_output(outdir, overwrite=False, continuing=False):
+    """Make `outdir`; refuse to replace an earlier run in it unless asked (--overwrite)."""
+
+    def prepare():
+        if os.path.exists(outdir) and not os.path.isdir(outdir):
+            raise UsageError(f"--output {outdir}: exists and is not a directory")
+        os.makedirs(outdir, exist_ok=True)
+        held = [n for n in os.listdir(outdir) if n in RUN_FILES + RUN_DIRS or n.endswith(".xdmf")]
+        if held and not continuing:
+            if not overwrite:
+                raise UsageError(f"output directory {outdir} already holds a run; pass "
+                                 "--overwrite to replace it or --output to choose another")
+            for name in held:
+                path = os.path.join(outdir, name)
+                shutil.rmtree(path) if os.path.isdir(path) else os.remove(path)
+        for name in RUN_DIRS:
+            os.makedirs(os.path.join(outdir, name), exist_ok=True)
+
+    _collective(prepare)
+
+
+def make_grid(config):
+    from hybrid_mp.advection import ghost_width
+    from hybrid_mp.grid import Grid
+
+    size = config["domain"]["size"]
+    periodic = [config["boundary"][f"{a}_lower"] == "periodic" for a in "xyz"[: len(size)]]
+    return Grid(size, config["grid"]["resolution"], origin=config["domain"]["origin"] or None,
+                periodic=periodic, ghost=ghost_width(config["time"]["cfl"]))
+
+
+def make_stages(config):
+    """The stage pipeline. Kinematic scenes: prescribed flow, then the level set."""
+    from hybrid_mp.flow import PrescribedFlow
+    from hybrid_mp.levelset import LevelSet
+
+    return [PrescribedFlow(config), LevelSet(config)]
+
+
+def build(config, outdir, restart=None, quiet=False, max_steps=None):
+    """A ready-to-run Simulation writing to `outdir`, and the line telling how to open it."""
+    from hybrid_mp import schedules as sch
+    from hybrid_mp.checkpoint import read_checkpoint
+    from hybrid_mp.schedules import state_fields
+    from hybrid_mp.simulation import Simulation, State
+    from hybrid_mp.stack import versions
+
+    grid = make_grid(config)
+    state = State(grid, config)
+    stages = make_stages(config)
+    for stage in stages:
+        stage.setup(state, restart=restart is not None)
+    first_frame = 0
+    if restart is not None:
+        meta = read_checkpoint(restart, grid, state_fields(state))
+        state.time, state.step, first_frame = float(meta["time"]), int(meta["step"]), int(meta["frame"])
+        state.meta.update({k[5:]: v for k, v in meta.items() if k.startswith("meta.")})
+
+    name = config["scene"]["name"] or "run"
+    header = "resolved config of this run; " + ", ".join(f"{k} {v}" for k, v in versions().items())
+    text = cfg.dumps(config, header)
+    if grid.comm.rank == 0:
+        with open(os.path.join(outdir, "config.toml"), "w") as f:
+            f.write(text)
+    t_end = config["time"]["t_end"]
+    out = config["output"]
+    interval = out["interval"] or t_end / out["frames"]
+    frames = sch.FrameOutput(outdir, name, interval, first_frame)
+    schedules = [
+        frames,
+        sch.Checkpointing(outdir, frames, out["checkpoint_every"], cfg.dumps(config)),
+        sch.DiagnosticsLog(os.path.join(outdir, "diagnostics.csv"), grid.comm),
+        sch.Progress(grid.comm, t_end, out["progress_seconds"], quiet),
+    ]
+    sim = Simulation(state, stages, schedules, t_end, max_steps)
+    return sim, f"open it with: paraview {os.path.join(outdir, name + '.xdmf')}"

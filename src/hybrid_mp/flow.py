@@ -1,0 +1,36 @@
+"""Prescribed flow: the velocity stage of the kinematic scenes (no pressure solve).
+
+Reads nothing; writes `velocity` (MAC). Each step sets the face velocities, ghosts included,
+to the scene's analytic field at the step's midpoint t + dt/2, which makes a back-trace in the
+frozen field second order in time.
+"""
+
+import math
+
+from hybrid_mp.registry import velocity_function
+from hybrid_mp.simulation import Stage
+
+
+class PrescribedFlow(Stage):
+    name = "flow"
+
+    def __init__(self, config):
+        self.velocity_fn = velocity_function(config)
+        self.cfl = config["time"]["cfl"]
+
+    def setup(self, state, restart=False):
+        state.fields["velocity"] = vel = state.grid.new_velocity()
+        if not restart:
+            vel.set_from(self.velocity_fn, state.time)
+
+    def max_dt(self, state):
+        # The field stored is the last step's (or t = 0's); the advection stage checks the
+        # back-trace against the ghost width, so a field that speeds up cannot go unnoticed.
+        speed = state.velocity.max_component()
+        return self.cfl * state.grid.h / speed if speed > 0 else math.inf
+
+    def step(self, state, dt):
+        state.velocity.set_from(self.velocity_fn, state.time + 0.5 * dt)
+
+    def cell_outputs(self, state):
+        return {"velocity": state.velocity.cell_centered()}

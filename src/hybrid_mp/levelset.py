@@ -1,0 +1,68 @@
+"""The grid level set: phi advected by the velocity and kept a signed distance.
+
+Reads `velocity`; writes `phi` (cell-centred, phi <= 0 water). Each step advects phi with the
+configured scheme and, every `levelset.reinit_every` steps, reinitialises it by fast sweeping.
+Reports the volume (area in 2D) of phi <= 0 relative to the initial one.
+"""
+
+import numpy as np
+
+from hybrid_mp.advection import Advector
+from hybrid_mp.registry import initial_phi
+from hybrid_mp.reinit import Reinitializer
+from hybrid_mp.simulation import Stage
+
+
+def water_volume(phi):
+    """Volume of phi <= 0 with the smeared Heaviside of width 1.5 h (sub-cell accurate)."""
+    h = phi.grid.h
+    eps = 1.5 * h
+    p = np.clip(phi.owned / eps, -1.0, 1.0)
+    water = 0.5 * (1.0 - p - np.sin(np.pi * p) / np.pi)
+    return phi.sum(water) * phi.grid.cell_volume
+
+
+class LevelSet(Stage):
+    name = "levelset"
+
+    def __init__(self, config):
+        self.config = config
+        self.reinit_every = config["levelset"]["reinit_every"]
+        band = config["levelset"]["reinit_band"]
+        self.band = band if band > 0 else None
+        self._figures = {}
+
+    def setup(self, state, restart=False):
+        grid = state.grid
+        self.advector = Advector(grid, self.config["advection"]["scheme"],
+                                 self.config["advection"]["limiter"])
+        self.reinit = Reinitializer(grid, band=self.band)
+        state.fields["phi"] = phi = grid.new_field("phi")
+        if not restart:
+            X, Y, Z = grid.coordinates(grid.cells)
+            phi.data[...] = initial_phi(self.config, X, Y, Z)
+            phi.update_ghosts()
+            self.reinit.reinitialize(phi)
+            state.meta["initial_volume"] = water_volume(phi)
+        self._figures = self._measure(state)
+
+    def step(self, state, dt):
+        phi = state.fields["phi"]
+        self.advector.advect_scalar(phi, state.velocity, dt)
+        reinit = self.reinit_every and (state.step + 1) % self.reinit_every == 0
+        if reinit:
+            self.reinit.reinitialize(phi)
+        self._figures = self._measure(state)
+        self._figures["reinit"] = int(bool(reinit))
+
+    def _measure(self, state):
+        vol = water_volume(state.fields["phi"])
+        v0 = state.meta.get("initial_volume", vol)
+        return {"volume": vol, "volume_ratio": vol / v0 if v0 else float("nan"),
+                "limited_fraction": self.advector.stats.get("limited_fraction", 0.0)}
+
+    def figures(self):
+        return dict(self._figures)
+
+    def cell_outputs(self, state):
+        return {"phi": state.fields["phi"].owned}

@@ -1,0 +1,163 @@
+"""What runs between steps: output frames, checkpoints, the diagnostics table, progress lines.
+
+Each is a `simulation.Schedule`. Frames fall on fixed simulated times (frame k at k * interval);
+checkpoints every K frames and when a run ends; a diagnostics row every step; a progress line
+on rank 0 every few wall seconds.
+"""
+
+import csv
+import math
+import os
+import sys
+import time as wallclock
+from datetime import timedelta
+
+from hybrid_mp.checkpoint import write_checkpoint
+from hybrid_mp.grid import Field
+from hybrid_mp.output import FrameWriter
+from hybrid_mp.simulation import Schedule
+
+
+def state_fields(state):
+    """Every Field of the state by name, MAC components expanded: what a checkpoint holds."""
+    out = {}
+    for name, f in state.fields.items():
+        if isinstance(f, Field):
+            out[name] = f
+        else:
+            out.update({c.name: c for c in f.components})
+    return out
+
+
+class FrameOutput(Schedule):
+    """Writes frame k at time k * interval; frame 0 at the start of a fresh run."""
+
+    def __init__(self, directory, basename, interval, first_frame=0):
+        self.directory, self.basename, self.interval = directory, basename, interval
+        self.frame = first_frame  # the next frame to write
+
+    def frame_time(self, k):
+        return k * self.interval
+
+    def start(self, sim):
+        self.writer = FrameWriter(sim.state.grid, self.directory, self.basename)
+        self.writer.truncate(self.frame)
+        if self.frame == 0:
+            self._write(sim)
+
+    def next_time(self, sim):
+        return self.frame_time(self.frame)
+
+    def after_step(self, sim):
+        if sim.state.time >= self.frame_time(self.frame) * (1 - 1e-12):
+            self._write(sim)
+
+    def _write(self, sim):
+        self.writer.write(self.frame, sim.state.time, sim.cell_outputs(), sim.particle_outputs())
+        self.frame += 1
+
+
+class Checkpointing(Schedule):
+    """Checkpoints every `every` frames (0: never on the way) and when the run ends."""
+
+    def __init__(self, directory, frames, every, config_text):
+        self.directory, self.frames, self.every = directory, frames, every
+        self.config_text = config_text
+        self.last_frame = frames.frame
+        self.path = None
+
+    def after_step(self, sim):
+        written = self.frames.frame - self.last_frame
+        if self.every and written >= self.every:
+            self.last_frame = self.frames.frame
+            self.write(sim)
+
+    def finish(self, sim, completed):
+        # A run that failed keeps its last good checkpoint rather than saving a broken state.
+        if completed and (self.path is None or self._step != sim.state.step):
+            self.write(sim)
+
+    def write(self, sim):
+        state = sim.state
+        self._step = state.step
+        self.path = os.path.join(self.directory, "checkpoints", f"checkpoint_{state.step:08d}.h5")
+        meta = {"time": state.time, "step": state.step, "frame": self.frames.frame,
+                "config": self.config_text}
+        meta.update({f"meta.{k}": v for k, v in state.meta.items()})
+        write_checkpoint(self.path, state.grid, state_fields(state), sim.particle_outputs(), meta)
+
+
+class DiagnosticsLog(Schedule):
+    """One CSV row a step on rank 0 (`diagnostics.csv`); a restart keeps rows up to its step."""
+
+    def __init__(self, path, comm):
+        self.path, self.comm = path, comm
+        self.file = None
+
+    def start(self, sim):
+        if self.comm.rank != 0:
+            return
+        rows, step = [], sim.state.step
+        if step > 0 and os.path.exists(self.path):
+            with open(self.path, newline="") as f:
+                rows = [r for r in csv.DictReader(f) if int(r["step"]) <= step]
+        self.columns = list(sim.figures())
+        self.file = open(self.path, "w", newline="")
+        self.writer = csv.DictWriter(self.file, self.columns, extrasaction="ignore")
+        self.writer.writeheader()
+        self.writer.writerows(rows)
+        if step == 0:
+            self.writer.writerow(sim.figures())
+        self.file.flush()
+
+    def after_step(self, sim):
+        if self.file:
+            self.writer.writerow({k: _fmt(v) for k, v in sim.figures().items()})
+            self.file.flush()
+
+    def finish(self, sim, completed):
+        if self.file:
+            self.file.close()
+            self.file = None
+
+
+def _fmt(v):
+    return repr(v) if isinstance(v, float) else v
+
+
+class Progress(Schedule):
+    """A progress line on rank 0 every `seconds` of wall time, and a summary at the end."""
+
+    def __init__(self, comm, t_end, seconds, quiet, stream=sys.stdout):
+        self.comm, self.t_end, self.seconds, self.quiet = comm, t_end, seconds, quiet
+        self.stream = stream
+
+    def start(self, sim):
+        self.t0 = self.last = wallclock.perf_counter()
+        self.sim_t0 = sim.state.time
+
+    def after_step(self, sim):
+        now = wallclock.perf_counter()
+        if self.quiet or self.comm.rank != 0 or now - self.last < self.seconds:
+            return
+        self.last = now
+        self.stream.write(self.line(sim, now) + "\n")
+        self.stream.flush()
+
+    def line(self, sim, now):
+        st = sim.state
+        per_step = (now - self.t0) / max(sim.steps_run, 1)
+        done = (st.time - self.sim_t0) / max(self.t_end - self.sim_t0, 1e-300)
+        left = (now - self.t0) * (1 - done) / done if done > 0 else math.nan
+        eta = str(timedelta(seconds=round(left))) if math.isfinite(left) else "?"
+        return (f"step {st.step:6d}  t = {st.time:.4g} of {self.t_end:g}  dt = {sim.dt:.3g}  "
+                f"{per_step:.3g} s/step  {eta} left")
+
+    def finish(self, sim, completed):
+        if self.quiet or self.comm.rank != 0:
+            return
+        wall = wallclock.perf_counter() - self.t0
+        status = "finished" if completed else "stopped"
+        self.stream.write(f"{status} at step {sim.state.step}, t = {sim.state.time:.6g}, "
+                          f"{sim.steps_run} steps in {wall:.1f} s\n")
+        self.stream.flush()

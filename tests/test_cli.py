@@ -1,0 +1,107 @@
+"""The command line contract: scenes, config cascade, one-line errors with exit status 2."""
+
+import tomllib
+
+import pytest
+
+from conftest import run_hybrid
+from hybrid_mp import config as cfg
+from hybrid_mp.errors import UsageError
+from hybrid_mp.scenes import load_scene, scene_files
+
+
+def one_line_error(proc):
+    err = proc.stderr.strip()
+    assert proc.returncode == 2, (proc.returncode, proc.stdout, proc.stderr)
+    assert "Traceback" not in err, err
+    assert len(err.splitlines()) == 1, err
+    assert err.startswith("hybrid-mp: error: "), err
+    return err
+
+
+def test_list_names_every_scene_with_a_description():
+    out = run_hybrid(["--list"]).stdout.splitlines()
+    names = {line.split()[0] for line in out}
+    assert {"zalesak", "vortex", "deformation"} <= names
+    assert all(len(line.split(None, 1)) == 2 for line in out)
+
+
+@pytest.mark.parametrize("args, expected", [
+    (["zalesk"], "did you mean 'zalesak'"),
+    (["zalesak", "--set", "grid.resolutoin=64"], "did you mean 'grid.resolution'"),
+    (["zalesak", "--set", "grid.resolution=abc"], "grid.resolution"),
+    (["zalesak", "--set", "grid.resolution=2.5"], "expected a whole number"),
+    (["zalesak", "--set", "time.cfl=10"], "time.cfl = 10 is out of range"),
+    (["zalesak", "--set", "advection.scheme=bfec"], "did you mean 'bfecc'"),
+    (["zalesak", "--set", "boundary.x_lower=periodic"], "periodic must be set on both faces"),
+    (["zalesak", "--set", "grids.resolution=64"], "unknown section [grids]"),
+    (["zalesak", "--set", "resolution"], "expected KEY=VALUE"),
+    (["zalesak", "--t-end", "-1"], "time.t_end = -1"),
+    (["zalesak", "--frobnicate"], "unknown option --frobnicate"),
+    (["zalesak", "--frame", "3"], "did you mean --frames"),
+    (["zalesak", "--config", "no/such/file.toml"], "no such file"),
+    (["--restart", "no/such/dir"], "no such file or directory"),
+    ([], "no scene given"),
+])
+def test_bad_input_gives_one_line_and_status_2(args, expected):
+    err = one_line_error(run_hybrid(args, check=False))
+    assert expected in err, err
+
+
+def test_bad_config_file_names_the_key(tmp_path):
+    path = tmp_path / "over.toml"
+    path.write_text("[initial]\nradius = 'big'\n")
+    err = one_line_error(run_hybrid(["zalesak", "--config", path], check=False))
+    assert "initial.radius" in err and "expected a number" in err
+    path.write_text("[grid\nresolution = 3\n")
+    assert "not valid TOML" in one_line_error(run_hybrid(["zalesak", "--config", path], check=False))
+
+
+def test_show_config_round_trips_through_the_validator():
+    out = run_hybrid(["zalesak", "--set", "grid.resolution=50", "--t-end", "10",
+                      "--show-config"]).stdout
+    resolved = tomllib.loads(out)
+    assert resolved["grid"]["resolution"] == 50
+    assert resolved["time"]["t_end"] == 10.0
+    assert resolved["initial"]["shape"] == "zalesak_disk"
+    assert cfg.validate(resolved) == resolved
+
+
+def test_every_bundled_scene_validates():
+    for name in scene_files():
+        resolved = cfg.validate(load_scene(name))
+        assert resolved["scene"]["description"], name
+
+
+def test_typed_values_and_defaults():
+    resolved = cfg.validate({"domain": {"size": [1, 2]}, "grid": {"resolution": 8}})
+    assert resolved["domain"]["size"] == [1.0, 2.0]
+    assert resolved["advection"]["scheme"] == "bfecc"
+    with pytest.raises(UsageError, match="expected 2 or 3 numbers"):
+        cfg.validate({"domain": {"size": [1.0]}})
+    with pytest.raises(UsageError, match="expected true or false"):
+        cfg.validate({"advection": {"limiter": 1}})
+    assert cfg.parse_assignment("advection.scheme=maccormack") == ("advection", "scheme", "maccormack")
+    assert cfg.parse_assignment("domain.size=[1, 2]") == ("domain", "size", [1, 2])
+
+
+def test_existing_output_is_not_overwritten_unless_asked(tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "config.toml").write_text("keep me\n")
+    args = ["zalesak", "--set", "grid.resolution=20", "--steps", "1", "--output", out, "--quiet"]
+    err = one_line_error(run_hybrid(args, check=False))
+    assert "already holds a run" in err and "--overwrite" in err
+    assert (out / "config.toml").read_text() == "keep me\n"
+    run_hybrid(args + ["--overwrite"])
+    assert (out / "config.toml").read_text() != "keep me\n"
+
+
+@pytest.mark.mpi
+def test_bad_input_under_mpirun_is_one_line_and_does_not_hang():
+    proc = run_hybrid(["zalesak", "--set", "grid.resolutoin=64"], nprocs=2, timeout=120, check=False)
+    assert proc.returncode != 0
+    err = proc.stderr.strip()
+    lines = [line for line in err.splitlines() if line.startswith("hybrid-mp:")]
+    assert len(lines) == 1 and "grid.resolution" in lines[0], err
+    assert "Traceback" not in err
