@@ -1,0 +1,124 @@
+"""Level-set reinitialisation to a signed distance by parallel fast sweeping (Zhao 2005).
+
+    r = Reinitializer(grid, band=None, tol=1e-12)
+    r.reinitialize(phi_field)   # in place; owned values -> signed distance, ghosts refreshed
+    r.stats                     # {"sweeps", "exchanges", "max_shift", ...}
+
+Method
+- Interface cells (a sign change to a face neighbour; phi <= 0 is water) get a first-order
+  estimate phi / |g| and are held fixed. g is taken per axis as the larger one-sided difference,
+  g_a = max(|phi - phi_-|, |phi_+ - phi|) / h, so the estimate never exceeds the linear
+  crossing distance along any axis (it is <= h) and stays sane at walls. It uses the input's
+  face neighbours only, after a ghost refresh, so it is identical on any partition.
+- Every other cell starts at sign * inf (sign * band * h with a band) and is min-updated by the
+  Godunov upwind discretisation of |grad phi| = 1, in 2^d Gauss-Seidel sweep orders.
+- Parallel: each rank sweeps its owned block with ghosts as boundary data, then the ghosts are
+  exchanged (Field.update_ghosts), until the global largest decrease is <= tol * h. The update
+  is monotone and upwind (a value only depends on smaller neighbours), so the iteration reaches
+  the unique discrete fixed point, which does not depend on the partition: 1-rank and n-rank
+  results agree to rounding. Walls are Neumann through the mirrored ghosts; periodic axes work
+  through the periodic ghosts (information crosses a seam once per exchange).
+- With a band, the result is min(band * h, distance) in magnitude: cells beyond the band stay
+  clamped at +-band * h.
+
+Signs never change, so the set of water cells (phi <= 0) is exactly preserved.
+"""
+
+import numpy as np
+
+from hybrid_mp.errors import SolverError, UsageError
+from hybrid_mp.kernels import sweeping
+
+
+class Reinitializer:
+    """Fast-sweeping reinitialisation of a cell-centred level set on `grid`.
+
+    band: distances are only needed within band * h of the interface; |phi| is clamped to
+    band * h beyond it (None: the whole domain). tol: stop when no owned value anywhere moved
+    by more than tol * h in one round of sweeps. max_iterations bounds the rounds (sweeps plus
+    exchange); running out raises SolverError on every rank.
+    """
+
+    def __init__(self, grid, band=None, tol=1e-12, max_iterations=None):
+        if band is not None and not band > 0:
+            raise UsageError(f"reinitialisation band = {band!r}; allowed: a number > 0 or none")
+        if not tol >= 0:
+            raise UsageError(f"reinitialisation tol = {tol!r}; allowed: a number >= 0")
+        if grid.ghost < 1:
+            raise UsageError("reinitialisation needs a grid ghost width >= 1")
+        self.grid = grid
+        self.band = None if band is None else float(band)
+        self.tol = float(tol)
+        self.cap = np.inf if band is None else float(band) * grid.h
+        if max_iterations is None:
+            # Serial fast sweeping of a distance needs a handful of rounds; every rank (or
+            # periodic seam) a characteristic crosses can add one. This is a generous bound.
+            max_iterations = 20 + 4 * sum(grid.proc_sizes) + 2 * sum(grid.periodic)
+        self.max_iterations = int(max_iterations)
+        self.stats = {"sweeps": 0, "exchanges": 0, "max_shift": 0.0, "iterations": 0,
+                      "interface_cells": 0}
+
+    def _dims(self, layout):
+        ox, oy, oz = layout.owned_offset
+        nx, ny, nz = layout.own_shape
+        return ox, oy, oz, nx, ny, nz
+
+    def reinitialize(self, phi):
+        """Turn the owned values of `phi` into a signed distance, in place; refresh its ghosts."""
+        g = self.grid
+        lay = phi.layout
+        if lay.array_shape != g.cells.array_shape or lay.stagger != g.cells.stagger:
+            raise UsageError(f"field {phi.name!r} is not on the grid's cell layout")
+        comm = g.comm
+        from mpi4py import MPI
+
+        ox, oy, oz, nx, ny, nz = self._dims(lay)
+        dim, h = g.dim, g.h
+        phi.update_ghosts()
+        exchanges = 1
+        phi0 = phi.data.copy()  # the input with valid ghosts, for the zero-crossing diagnostic
+
+        out = np.empty(lay.own_shape[::-1], dtype=phi.data.dtype)
+        fixed = np.zeros(lay.own_shape[::-1], dtype=np.uint8)
+        n_iface, n_bad = sweeping.interface_init(
+            phi.data, out, fixed, ox, oy, oz, nx, ny, nz, dim, h, self.cap
+        )
+        counts = comm.allreduce(np.array([n_iface, n_bad], dtype=np.int64), op=MPI.SUM)
+        n_iface, n_bad = int(counts[0]), int(counts[1])
+        self.stats = {"sweeps": 0, "exchanges": exchanges, "max_shift": 0.0, "iterations": 0,
+                      "interface_cells": int(n_iface)}
+        if n_bad:
+            raise SolverError(f"level set {phi.name!r} has {n_bad} non-finite value(s)")
+        if n_iface == 0:
+            # no interface anywhere: nothing to measure a distance from
+            if self.band is not None:
+                np.clip(phi.owned, -self.cap, self.cap, out=phi.owned)
+            phi.update_ghosts()
+            self.stats["exchanges"] += 1
+            return phi
+
+        phi.owned[...] = out
+        phi.update_ghosts()
+        exchanges += 1
+        threshold = self.tol * h
+        sweeps = 0
+        converged = False
+        for it in range(1, self.max_iterations + 1):
+            change = sweeping.sweep(phi.data, fixed, ox, oy, oz, nx, ny, nz, dim, h)
+            sweeps += 1 << dim
+            phi.update_ghosts()
+            exchanges += 1
+            change = comm.allreduce(float(change), op=MPI.MAX)
+            if change <= threshold:
+                converged = True
+                break
+        self.stats.update(sweeps=sweeps, exchanges=exchanges, iterations=it)
+        if not converged:
+            raise SolverError(
+                f"reinitialisation of {phi.name!r} did not converge in {self.max_iterations} "
+                f"rounds of sweeps (last change {change / h:.3g} h > tol {self.tol:g} h)"
+            )
+        shift = sweeping.crossing_shift(phi0, phi.data, ox, oy, oz, nx, ny, nz, dim)
+        self.stats["max_shift"] = comm.allreduce(float(shift), op=MPI.MAX) * h
+        return phi
+
