@@ -37,6 +37,11 @@ class Reinitializer:
     band * h beyond it (None: the whole domain). tol: stop when no owned value anywhere moved
     by more than tol * h in one round of sweeps. max_iterations bounds the rounds (sweeps plus
     exchange); running out raises SolverError on every rank.
+
+    stats after a call: "iterations" (rounds), "sweeps" (2^d per round), "exchanges" (ghost
+    refreshes, including the one on entry and the one after the initial values),
+    "interface_cells" (global count of fixed cells) and "max_shift": the largest displacement,
+    in length units, of a linear zero crossing between face neighbours (input vs output).
     """
 
     def __init__(self, grid, band=None, tol=1e-12, max_iterations=None):
