@@ -243,6 +243,16 @@ def test_errors(tmp_path):
         read_checkpoint(path, grid, extra)
 
 
+def test_checkpoint_meta_without_grid(tmp_path):
+    from hybrid_mp.checkpoint import checkpoint_meta
+    from hybrid_mp.errors import UsageError
+
+    do_write(tmp_path, 2)
+    assert meta_equal(meta(), checkpoint_meta(tmp_path / "checkpoints" / "checkpoint_00004.h5"))
+    with pytest.raises(UsageError, match="does not exist"):
+        checkpoint_meta(tmp_path / "missing.h5")
+
+
 def test_latest_checkpoint(tmp_path):
     from hybrid_mp.checkpoint import checkpoint_path, latest_checkpoint
 

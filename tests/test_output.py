@@ -255,6 +255,7 @@ def test_truncate_and_rewrite(tmp_path):
     w = FrameWriter(grid, tmp_path, "run")
     w.write(0, 0.0, cell_fields(grid, 0), particle_sets(0, 0, 2))
     check_series(tmp_path / "run.xdmf", 2, 1, 1)
+    assert [p.name for p in (tmp_path / "frames").iterdir()] == ["run_00000.h5"]
 
 
 def test_bad_input(tmp_path):
@@ -269,3 +270,21 @@ def test_bad_input(tmp_path):
     with pytest.raises(ValueError, match="name"):
         FrameWriter(grid, tmp_path, "a b")
     assert w.frames() == []
+
+
+def test_crash_mid_frame_leaves_readable_index(tmp_path, monkeypatch):
+    from hybrid_mp.output import FrameWriter
+
+    grid = make_grid(3)
+    w = FrameWriter(grid, tmp_path, "run")
+    for frame in range(2):
+        w.write(frame, TIMES[frame], cell_fields(grid, frame), particle_sets(0, frame, 3))
+
+    def crash(*args):
+        raise RuntimeError("killed while writing")
+
+    monkeypatch.setattr(FrameWriter, "_write_header", crash)  # dies with frame 2's file open
+    with pytest.raises(RuntimeError):
+        w.write(2, TIMES[2], cell_fields(grid, 2), particle_sets(0, 2, 3))
+    assert (tmp_path / "frames" / "run_00002.h5").exists()  # the half-written file ...
+    check_series(tmp_path / "run.xdmf", 3, 1, 2)  # ... is not in the index, which still reads

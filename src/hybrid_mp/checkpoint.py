@@ -196,6 +196,39 @@ def read_checkpoint(path, grid, fields, particle_sets=None):
     return meta
 
 
+def checkpoint_meta(path):
+    """The meta dict of checkpoint PATH, without a grid (e.g. its config, before the grid exists).
+
+    Not collective: every rank that calls it opens the file read-only on its own. Raises
+    UsageError if PATH is missing or not a hybrid_mp checkpoint.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise UsageError(f"checkpoint {path} does not exist")
+    h5py = _h5py()
+    try:
+        f = h5py.File(path, "r")
+    except OSError:
+        raise UsageError(f"{path} is not an HDF5 file, so not a hybrid_mp checkpoint") from None
+    with f:
+        error = _check_format(f, path)
+        if error:
+            raise UsageError(error)
+        return _decode_meta(f["meta"])
+
+
+def _check_format(f, path):
+    if f.attrs.get("format") != FORMAT or "grid" not in f or "meta" not in f:
+        return f"{path} is not a hybrid_mp checkpoint (no '{FORMAT}' format attribute)"
+    version = int(f.attrs.get("format_version", 0))
+    if version > FORMAT_VERSION:
+        return (
+            f"{path} is checkpoint format {version}; this hybrid_mp reads up to "
+            f"{FORMAT_VERSION}: restart with a newer hybrid_mp"
+        )
+    return None
+
+
 def _read_rows(ds, lo, hi):
     if hi <= lo:
         return np.empty((0,) + ds.shape[1:], dtype=ds.dtype)
@@ -210,14 +243,9 @@ def _check_file(path, grid, fields):
     except OSError:
         return f"{path} is not an HDF5 file, so not a hybrid_mp checkpoint"
     with f:
-        if f.attrs.get("format") != FORMAT or "grid" not in f:
-            return f"{path} is not a hybrid_mp checkpoint (no '{FORMAT}' format attribute)"
-        version = int(f.attrs.get("format_version", 0))
-        if version > FORMAT_VERSION:
-            return (
-                f"{path} is checkpoint format {version}; this hybrid_mp reads up to "
-                f"{FORMAT_VERSION}: restart with a newer hybrid_mp"
-            )
+        error = _check_format(f, path)
+        if error:
+            return error
         g = f["grid"]
         dim, n = int(g.attrs["dim"]), tuple(int(v) for v in g.attrs["n"])
         have = " x ".join(str(v) for v in n[:dim])

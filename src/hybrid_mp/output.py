@@ -147,7 +147,8 @@ class FrameWriter:
 
     Every method is collective over grid.comm. Constructing a writer on an existing directory
     picks up the frames its index lists, so a restart can `truncate(frame)` and go on; writing
-    frame f forgets any listed frame >= f first (a fresh run over old output starts clean).
+    frame f forgets any listed frame >= f first, and the writer's first write deletes their files
+    (a fresh run over old output starts clean).
     """
 
     def __init__(self, grid, directory, basename):
@@ -160,6 +161,7 @@ class FrameWriter:
         # rank 0 only: ordered block names -> {frame: (time, xml text of that frame's grid)}
         self._blocks = {GRID_BLOCK: {}}
         self._times = {}
+        self._written = False
         error = None
         if self.comm.rank == 0:
             try:
@@ -221,8 +223,10 @@ class FrameWriter:
         layout, error = agreed_schema(comm, particle_sets)
         _raise_if(error, ValueError)
 
-        # Forget listed frames >= this one before overwriting any file they point to.
-        self._forget_from(frame, delete_files=False)
+        # Forget listed frames >= this one before overwriting any file they point to. The first
+        # write of a writer also deletes those files: they belong to a run this one replaces.
+        self._forget_from(frame, delete_files=not self._written)
+        self._written = True
 
         path = self.frame_path(frame)
         h5py = _h5py()
