@@ -13,6 +13,9 @@ No pickles: everything is plain HDF5 that h5py, h5dump or any HDF5 tool can read
 written under PATH.tmp and renamed by rank 0 once closed, so a crash never leaves a half
 checkpoint under the real name, and `latest_checkpoint` never sees a .tmp file.
 
+API: write_checkpoint, read_checkpoint (collective), checkpoint_meta (meta only, no grid, not
+collective), latest_checkpoint, checkpoint_path.
+
 Meta values round-trip exactly: bool, int (any size), float, str, numpy scalars (come back as
 Python scalars), numpy arrays, and lists/dicts of those JSON can hold (tuples come back as lists).
 """
