@@ -51,7 +51,9 @@ class LevelSet(Stage):
         self.advector.advect_scalar(phi, state.velocity, dt)
         reinit = self.reinit_every and (state.step + 1) % self.reinit_every == 0
         if reinit:
-            self.reinit.reinitialize(phi)
+            # Advected phi is near a distance; rescaling its interface cells every step
+            # would drift the interface (see reinit.py), so they keep their values.
+            self.reinit.reinitialize(phi, keep_interface=True)
         self._figures = self._measure(state)
         self._figures["reinit"] = int(bool(reinit))
 

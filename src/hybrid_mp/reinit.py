@@ -5,8 +5,14 @@
     r.stats                     # {"sweeps", "exchanges", "max_shift", ...}
 
 Method
-- Interface cells (a sign change to a face neighbour; phi <= 0 is water) get a first-order
-  estimate phi / |g| and are held fixed. g is taken per axis as the larger one-sided difference,
+- Interface cells (a sign change to a face neighbour; phi <= 0 is water) are held fixed, at
+  their own value (`keep_interface=True`, for a level set that is already near a distance:
+  the map is then idempotent and repeated reinitialisation never moves the interface) or at a
+  first-order estimate phi / |g| (`keep_interface=False`, for an arbitrary input). Rescaling
+  every step is not idempotent on curved interfaces: measured on the 3D deformation test at
+  64^3, it moved the interface outwards by a fraction of a cell a step and grew the water
+  volume 3.4x by t = T, where keeping the values lost 33% (the plain level-set baseline).
+  For the estimate, g is taken per axis as the larger one-sided difference,
   g_a = max(|phi - phi_-|, |phi_+ - phi|) / h, so the estimate never exceeds the linear
   crossing distance along any axis (it is <= h) and stays sane at walls. It uses the input's
   face neighbours only, after a ghost refresh, so it is identical on any partition.
@@ -68,8 +74,11 @@ class Reinitializer:
         nx, ny, nz = layout.own_shape
         return ox, oy, oz, nx, ny, nz
 
-    def reinitialize(self, phi):
-        """Turn the owned values of `phi` into a signed distance, in place; refresh its ghosts."""
+    def reinitialize(self, phi, keep_interface=False):
+        """Turn the owned values of `phi` into a signed distance, in place; refresh its ghosts.
+
+        keep_interface: hold interface cells at their value rather than rescale them.
+        """
         g = self.grid
         lay = phi.layout
         if lay.array_shape != g.cells.array_shape or lay.stagger != g.cells.stagger:
@@ -86,7 +95,7 @@ class Reinitializer:
         out = np.empty(lay.own_shape[::-1], dtype=phi.data.dtype)
         fixed = np.zeros(lay.own_shape[::-1], dtype=np.uint8)
         n_iface, n_bad = sweeping.interface_init(
-            phi.data, out, fixed, ox, oy, oz, nx, ny, nz, dim, h, self.cap
+            phi.data, out, fixed, ox, oy, oz, nx, ny, nz, dim, h, self.cap, bool(keep_interface)
         )
         counts = comm.allreduce(np.array([n_iface, n_bad], dtype=np.int64), op=MPI.SUM)
         n_iface, n_bad = int(counts[0]), int(counts[1])

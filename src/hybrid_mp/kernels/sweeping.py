@@ -19,7 +19,7 @@ TINY = 5e-324
 
 
 @jit
-def interface_init(phi, out, fixed, ox, oy, oz, nx, ny, nz, dim, h, cap):
+def interface_init(phi, out, fixed, ox, oy, oz, nx, ny, nz, dim, h, cap, keep):
     """Initial values of the owned cells; returns (interface cells, non-finite inputs).
 
     `phi` must have valid ghosts. A cell with a sign change to a face neighbour is an interface
@@ -27,7 +27,9 @@ def interface_init(phi, out, fixed, ox, oy, oz, nx, ny, nz, dim, h, cap):
     one-sided difference), fixed = 1. Because the difference towards a crossing neighbour is
     part of g, |out| never exceeds the linear crossing distance along any axis (<= h), and the
     larger one-sided difference stays valid at walls, where the mirrored ghost makes the
-    backward difference zero. Other cells get sign * cap (cap = inf without a band), fixed = 0.
+    backward difference zero. With `keep`, interface cells keep their value instead: that map
+    is idempotent, so reinitialising every step never moves the interface. Other cells get
+    sign * cap (cap = inf without a band), fixed = 0.
     """
     n_iface = 0
     n_bad = 0
@@ -62,7 +64,7 @@ def interface_init(phi, out, fixed, ox, oy, oz, nx, ny, nz, dim, h, cap):
                     g2 += g * g
                 if cross:
                     # g2 > 0: the crossing neighbour differs from p (one is <= 0, one > 0)
-                    d = min(abs(p) / np.sqrt(g2), cap)
+                    d = min(abs(p) if keep else abs(p) / np.sqrt(g2), cap)
                     if not water and d <= 0.0:
                         d = TINY  # an underflow must not turn air (phi > 0) into water
                     out[k, j, i] = -d if water else d
