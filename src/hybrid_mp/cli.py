@@ -10,6 +10,7 @@ import os
 import sys
 
 from hybrid_mp.errors import SolverError, UsageError
+from hybrid_mp.stack import world_rank as _rank
 
 PROG = "hybrid-mp"
 
@@ -64,12 +65,6 @@ def split_petsc_args(extras):
             raise UsageError(f"unexpected argument '{arg}'")
         petsc_args.append(arg)
     return petsc_args
-
-
-def _rank():
-    if "mpi4py.MPI" in sys.modules:
-        return sys.modules["mpi4py.MPI"].COMM_WORLD.rank
-    return 0
 
 
 def main(argv=None):

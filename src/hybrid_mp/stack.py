@@ -14,6 +14,16 @@ from hybrid_mp.errors import UsageError
 _DEBIAN_PETSC = "/usr/lib/petscdir/petsc3*/x86_64-linux-gnu-real/lib/python3/dist-packages"
 
 
+def world_rank():
+    """This process's MPI rank, from MPI if it is up, else from the launcher's environment."""
+    if "mpi4py.MPI" in sys.modules:
+        return sys.modules["mpi4py.MPI"].COMM_WORLD.rank
+    for var in ("OMPI_COMM_WORLD_RANK", "PMI_RANK", "PMIX_RANK", "SLURM_PROCID"):
+        if var in os.environ:
+            return int(os.environ[var])
+    return 0
+
+
 def _add_debian_petsc_path():
     for path in sorted(glob.glob(_DEBIAN_PETSC), reverse=True):
         if path not in sys.path:

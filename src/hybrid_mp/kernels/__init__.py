@@ -6,17 +6,11 @@ so each rank gets its own cache directory (unless the user chose one).
 
 import os
 
-
-def _rank():
-    for var in ("OMPI_COMM_WORLD_RANK", "PMI_RANK", "PMIX_RANK", "SLURM_PROCID"):
-        if var in os.environ:
-            return os.environ[var]
-    return "0"
-
+from hybrid_mp.stack import world_rank
 
 if "NUMBA_CACHE_DIR" not in os.environ:
     root = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    os.environ["NUMBA_CACHE_DIR"] = os.path.join(root, "hybrid_mp", "numba", f"rank{_rank()}")
+    os.environ["NUMBA_CACHE_DIR"] = os.path.join(root, "hybrid_mp", "numba", f"rank{world_rank()}")
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 
 import numba  # noqa: E402
