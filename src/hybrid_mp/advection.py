@@ -70,6 +70,8 @@ class Advector:
     def __init__(self, grid, scheme="bfecc", limiter=True):
         if scheme not in SCHEMES:
             raise UsageError(f"advection scheme {scheme!r} is unknown; allowed: {', '.join(SCHEMES)}")
+        if grid.ghost < 1:
+            raise UsageError(f"advection needs a ghost width >= 1 (ghost_width(cfl)); the grid has {grid.ghost}")
         self.grid, self.scheme, self.limiter = grid, scheme, bool(limiter)
         self.stats = {}
         self._geometry = {}

@@ -17,25 +17,37 @@ Kernels loop k, j, i over the owned block given by `own = (i0, i1, j0, j1, k0, k
 allocate nothing.
 """
 
-from hybrid_mp.kernels import jit
+import numpy as np
+
+from hybrid_mp.kernels import jit, numba  # noqa: F401  (jit: sets the per-rank cache)
+
+# Helpers are inlined at numba-IR level: as separate functions, every call taking an array
+# costs NRT reference-count calls, which made the kernels about 2x slower.
+inline = numba.njit(inline="always")
+
+# The kernels allocate nothing, so they are compiled without numba's reference-counting runtime
+# (NRT): even with inlined helpers numba leaves atomic incref/decref calls inside the loops
+# (measured: SL pass 56 ns/cell without NRT, 80-100 ns/cell with). Otherwise the same options as
+# `hybrid_mp.kernels.jit` (which is imported first, so the per-rank cache directory is set).
+kernel = numba.njit(cache=True, nogil=True, fastmath=False, _nrt=False)
 
 
-@jit
+@inline
 def _stencil(nz, ny, nx, x, y, z):
     """Base index and fractions of the multilinear stencil at (x, y, z); ok=False if outside."""
     if not (x >= 0.0 and x <= nx - 1.0 and y >= 0.0 and y <= ny - 1.0):
         return 0, 0, 0, 0.0, 0.0, 0.0, False
-    i = min(int(x), nx - 2)
-    j = min(int(y), ny - 2)
+    i = np.minimum(np.int64(x), nx - 2)
+    j = np.minimum(np.int64(y), ny - 2)
     if nz == 1:
         return i, j, 0, x - i, y - j, 0.0, True
     if not (z >= 0.0 and z <= nz - 1.0):
         return 0, 0, 0, 0.0, 0.0, 0.0, False
-    k = min(int(z), nz - 2)
+    k = np.minimum(np.int64(z), nz - 2)
     return i, j, k, x - i, y - j, z - k, True
 
 
-@jit
+@inline
 def _interp_at(a, i, j, k, fx, fy, fz):
     """Multilinear value of `a` on the stencil (i, j, k) + {0,1}^d with fractions (fx, fy, fz)."""
     c00 = a[k, j, i] + fx * (a[k, j, i + 1] - a[k, j, i])
@@ -49,20 +61,21 @@ def _interp_at(a, i, j, k, fx, fy, fz):
     return c0 + fz * (c1 - c0)
 
 
-@jit
+@inline
 def _minmax_at(a, i, j, k):
     """Min and max of `a` over the 2^d stencil points at base (i, j, k)."""
-    lo = min(min(a[k, j, i], a[k, j, i + 1]), min(a[k, j + 1, i], a[k, j + 1, i + 1]))
-    hi = max(max(a[k, j, i], a[k, j, i + 1]), max(a[k, j + 1, i], a[k, j + 1, i + 1]))
+    v0, v1, v2, v3 = a[k, j, i], a[k, j, i + 1], a[k, j + 1, i], a[k, j + 1, i + 1]
+    lo = np.minimum(np.minimum(v0, v1), np.minimum(v2, v3))
+    hi = np.maximum(np.maximum(v0, v1), np.maximum(v2, v3))
     if a.shape[0] > 1:
-        lo = min(lo, min(min(a[k + 1, j, i], a[k + 1, j, i + 1]),
-                         min(a[k + 1, j + 1, i], a[k + 1, j + 1, i + 1])))
-        hi = max(hi, max(max(a[k + 1, j, i], a[k + 1, j, i + 1]),
-                         max(a[k + 1, j + 1, i], a[k + 1, j + 1, i + 1])))
+        v0, v1 = a[k + 1, j, i], a[k + 1, j, i + 1]
+        v2, v3 = a[k + 1, j + 1, i], a[k + 1, j + 1, i + 1]
+        lo = np.minimum(lo, np.minimum(np.minimum(v0, v1), np.minimum(v2, v3)))
+        hi = np.maximum(hi, np.maximum(np.maximum(v0, v1), np.maximum(v2, v3)))
     return lo, hi
 
 
-@jit
+@inline
 def _lerp(a, x, y, z):
     i, j, k, fx, fy, fz, ok = _stencil(a.shape[0], a.shape[1], a.shape[2], x, y, z)
     if not ok:
@@ -70,7 +83,7 @@ def _lerp(a, x, y, z):
     return _interp_at(a, i, j, k, fx, fy, fz), True
 
 
-@jit
+@inline
 def _velocity(u, v, w, x, y, z, d, dim3):
     """Velocity (u, v, w) at q-local (x, y, z); d holds the per-component offsets dv."""
     ux, ok1 = _lerp(u, x + d[0], y + d[1], z + d[2])
@@ -78,50 +91,76 @@ def _velocity(u, v, w, x, y, z, d, dim3):
     uz, ok3 = 0.0, True
     if dim3:
         uz, ok3 = _lerp(w, x + d[6], y + d[7], z + d[8])
-    return ux, uy, uz, ok1 and ok2 and ok3
+    return ux, uy, uz, ok1 & ok2 & ok3
 
 
-@jit
-def _trace(u, v, w, x, y, z, s, d, b, dim3):
-    """RK2 (midpoint) back-trace from (x, y, z) over s = dt/h, clamped to the box b."""
-    ux, uy, uz, ok1 = _velocity(u, v, w, x, y, z, d, dim3)
+@inline
+def _node_velocity(u, v, w, i, j, k, n, f, dim3):
+    """Velocity at the q grid point (i, j, k): the stencil offsets n and fractions f are fixed.
+
+    A grid point is at most half a cell from a velocity sample, so with a ghost width >= 1 this
+    stencil is always inside the block (the Advector checks that once, at set-up).
+    """
+    ux = _interp_at(u, i + n[0], j + n[1], k + n[2], f[0], f[1], f[2])
+    uy = _interp_at(v, i + n[3], j + n[4], k + n[5], f[3], f[4], f[5])
+    uz = 0.0
+    if dim3:
+        uz = _interp_at(w, i + n[6], j + n[7], k + n[8], f[6], f[7], f[8])
+    return ux, uy, uz
+
+
+@inline
+def _trace(u, v, w, i, j, k, s, g, dim3):
+    """RK2 (midpoint) back-trace from grid point (i, j, k) over s = dt/h, clamped to the box."""
+    d, n, f, b = g
+    x, y, z = i + 0.0, j + 0.0, k + 0.0
+    ux, uy, uz = _node_velocity(u, v, w, i, j, k, n, f, dim3)
     hs = 0.5 * s
-    mx = min(max(x - hs * ux, b[0]), b[1])
-    my = min(max(y - hs * uy, b[2]), b[3])
-    mz = min(max(z - hs * uz, b[4]), b[5])
-    ux, uy, uz, ok2 = _velocity(u, v, w, mx, my, mz, d, dim3)
-    bx = min(max(x - s * ux, b[0]), b[1])
-    by = min(max(y - s * uy, b[2]), b[3])
-    bz = min(max(z - s * uz, b[4]), b[5])
-    return bx, by, bz, ok1 and ok2
+    mx = np.minimum(np.maximum(x - hs * ux, b[0]), b[1])
+    my = np.minimum(np.maximum(y - hs * uy, b[2]), b[3])
+    mz = np.minimum(np.maximum(z - hs * uz, b[4]), b[5])
+    ux, uy, uz, ok = _velocity(u, v, w, mx, my, mz, d, dim3)
+    bx = np.minimum(np.maximum(x - s * ux, b[0]), b[1])
+    by = np.minimum(np.maximum(y - s * uy, b[2]), b[3])
+    bz = np.minimum(np.maximum(z - s * uz, b[4]), b[5])
+    return bx, by, bz, ok
 
 
+@inline
 def _unpack(dv, lo, hi):
-    return (
-        (dv[0, 0], dv[0, 1], dv[0, 2], dv[1, 0], dv[1, 1], dv[1, 2], dv[2, 0], dv[2, 1], dv[2, 2]),
-        (lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]),
+    """Loop-invariant geometry as scalars: offsets d, their floor n and fraction f, box b."""
+    d = (dv[0, 0], dv[0, 1], dv[0, 2], dv[1, 0], dv[1, 1], dv[1, 2], dv[2, 0], dv[2, 1], dv[2, 2])
+    fl = (
+        np.floor(d[0]), np.floor(d[1]), np.floor(d[2]), np.floor(d[3]), np.floor(d[4]),
+        np.floor(d[5]), np.floor(d[6]), np.floor(d[7]), np.floor(d[8]),
     )
+    n = (
+        np.int64(fl[0]), np.int64(fl[1]), np.int64(fl[2]), np.int64(fl[3]), np.int64(fl[4]),
+        np.int64(fl[5]), np.int64(fl[6]), np.int64(fl[7]), np.int64(fl[8]),
+    )
+    f = (
+        d[0] - fl[0], d[1] - fl[1], d[2] - fl[2], d[3] - fl[3], d[4] - fl[4],
+        d[5] - fl[5], d[6] - fl[6], d[7] - fl[7], d[8] - fl[8],
+    )
+    b = (lo[0], hi[0], lo[1], hi[1], lo[2], hi[2])
+    return d, n, f, b
 
 
-_unpack = jit(_unpack)
-
-
-@jit
+@kernel
 def sl_pass(src, dst, u, v, w, s, dv, lo, hi, own, dim3, a1, c_src, c_a1):
     """dst = c_src * SL(src; s) + c_a1 * a1 at every owned point; returns the `outside` count.
 
     SL: c_src = 1, c_a1 = 0. BFECC backward pass fused with the correction:
     src = q_hat, s = -dt/h, c_src = -1/2, a1 = q^n, c_a1 = 3/2 gives q_corr directly.
     """
-    d, b = _unpack(dv, lo, hi)
+    g = _unpack(dv, lo, hi)
     nz, ny, nx = src.shape
     use_a1 = c_a1 != 0.0
     outside = 0
     for k in range(own[4], own[5]):
         for j in range(own[2], own[3]):
             for i in range(own[0], own[1]):
-                x, y, z = float(i), float(j), float(k)
-                bx, by, bz, ok = _trace(u, v, w, x, y, z, s, d, b, dim3)
+                bx, by, bz, ok = _trace(u, v, w, i, j, k, s, g, dim3)
                 si, sj, sk, fx, fy, fz, ok2 = _stencil(nz, ny, nx, bx, by, bz)
                 if ok and ok2:
                     val = _interp_at(src, si, sj, sk, fx, fy, fz)
@@ -135,7 +174,7 @@ def sl_pass(src, dst, u, v, w, s, dv, lo, hi, own, dim3, a1, c_src, c_a1):
     return outside
 
 
-@jit
+@kernel
 def limited_pass(src, dst, u, v, w, s, dv, lo, hi, own, dim3, qn, qhat, limit):
     """BFECC final pass: dst = SL(src = q_corr; s), limited against q^n's stencil -> q_hat.
 
@@ -143,15 +182,14 @@ def limited_pass(src, dst, u, v, w, s, dv, lo, hi, own, dim3, qn, qhat, limit):
     plain SL value q_hat is used instead (Selle et al. 2008). dst may be qhat itself.
     Returns (outside, limited).
     """
-    d, b = _unpack(dv, lo, hi)
+    g = _unpack(dv, lo, hi)
     nz, ny, nx = src.shape
     outside = 0
     limited = 0
     for k in range(own[4], own[5]):
         for j in range(own[2], own[3]):
             for i in range(own[0], own[1]):
-                x, y, z = float(i), float(j), float(k)
-                bx, by, bz, ok = _trace(u, v, w, x, y, z, s, d, b, dim3)
+                bx, by, bz, ok = _trace(u, v, w, i, j, k, s, g, dim3)
                 si, sj, sk, fx, fy, fz, ok2 = _stencil(nz, ny, nx, bx, by, bz)
                 if ok and ok2:
                     val = _interp_at(src, si, sj, sk, fx, fy, fz)
@@ -167,23 +205,22 @@ def limited_pass(src, dst, u, v, w, s, dv, lo, hi, own, dim3, qn, qhat, limit):
     return outside, limited
 
 
-@jit
+@kernel
 def maccormack_pass(qhat, dst, u, v, w, s, dv, lo, hi, own, dim3, qn, limit):
     """MacCormack: dst = q_hat + (q^n - SL(q_hat; -s)) / 2, limited as in `limited_pass`.
 
     The limiter's stencil is that of the forward trace (recomputed here, identical to the first
     pass), so no min/max arrays are stored. Returns (outside, limited).
     """
-    d, b = _unpack(dv, lo, hi)
+    g = _unpack(dv, lo, hi)
     nz, ny, nx = qhat.shape
     outside = 0
     limited = 0
     for k in range(own[4], own[5]):
         for j in range(own[2], own[3]):
             for i in range(own[0], own[1]):
-                x, y, z = float(i), float(j), float(k)
                 here = qhat[k, j, i]
-                bx, by, bz, ok = _trace(u, v, w, x, y, z, -s, d, b, dim3)
+                bx, by, bz, ok = _trace(u, v, w, i, j, k, -s, g, dim3)
                 si, sj, sk, fx, fy, fz, ok2 = _stencil(nz, ny, nx, bx, by, bz)
                 if not (ok and ok2):
                     outside += 1
@@ -191,7 +228,7 @@ def maccormack_pass(qhat, dst, u, v, w, s, dv, lo, hi, own, dim3, qn, limit):
                     continue
                 val = here + 0.5 * (qn[k, j, i] - _interp_at(qhat, si, sj, sk, fx, fy, fz))
                 if limit:
-                    bx, by, bz, ok = _trace(u, v, w, x, y, z, s, d, b, dim3)
+                    bx, by, bz, ok = _trace(u, v, w, i, j, k, s, g, dim3)
                     si, sj, sk, fx, fy, fz, ok2 = _stencil(nz, ny, nx, bx, by, bz)
                     if ok and ok2:
                         qlo, qhi = _minmax_at(qn, si, sj, sk)
