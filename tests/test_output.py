@@ -105,7 +105,11 @@ def read_xdmf(path):
         r.UpdateTimeStep(t)
         out = r.GetOutputDataObject(0)
         blocks = {}
-        if out.IsA("vtkMultiBlockDataSet"):
+        if not out.IsA("vtkMultiBlockDataSet"):  # a grid alone is not wrapped in blocks
+            d2 = out.NewInstance()
+            d2.DeepCopy(out)
+            blocks["fluid"] = d2
+        else:
             for b in range(out.GetNumberOfBlocks()):
                 d = out.GetBlock(b)
                 name = out.GetMetaData(b).Get(vtkMultiBlockDataSet.NAME())
