@@ -1,0 +1,495 @@
+"""Pressure projection: a variable-density Poisson solve with PETSc KSP and hypre BoomerAMG.
+
+    beta = face_coefficients(grid, phi, rho_water, rho_air, method="ghost-fluid")
+    proj = Projection(grid, boundary, prefix="pressure_", rtol=1e-8)
+    stats = proj.project(velocity, beta, dt)   # velocity <- divergence-free part, in place
+    proj.pressure                             # Field on grid.cells: the last pressure
+
+Discretisation (MAC grid, cubic cells of size h)
+- div u on cell c = sum_d (u_d[c + e_d] - u_d[c]) / h, with u_d[c] the lower face of cell c.
+- The projection solves div(dt beta grad p) = div u* with beta = 1/rho on faces, then sets
+  u_f <- u*_f - dt beta_f (p_hi - p_lo) / h on every face that is not a wall or inflow face.
+  The linear system is the symmetric positive (semi-)definite A p = b with
+  A_cc = sum of beta_f over the cell's faces, A_cn = -beta_f, b = -(h / dt) sum_d (u_hi - u_lo).
+- Boundary faces (keys "x_lower", "x_upper", "y_lower", ... ; missing faces default to
+  "free-slip", or "periodic" on a periodic grid axis):
+  "free-slip" / "no-slip": a wall. The normal velocity on the face is set to zero and never
+      updated; homogeneous Neumann for p (the face has no entry in A).
+  "inflow": the normal velocity on the face is prescribed (left as given); Neumann for p.
+  "open": Dirichlet p = 0 on the face (half a cell from the centre: A_cc += 2 beta_f); the
+      face velocity is updated with the one-sided gradient 2 p_c / h.
+  "periodic": must match the grid's periodic flag on that axis.
+  Without an open face the problem is singular (constants): a constant null space is attached
+  to the matrix, the right-hand side is made compatible (its mean is removed) and the returned
+  pressure has zero mean.
+
+Assembly: the star-stencil cell DMDA (`grid.star_cells()`) gives the preallocated matrix
+(`da.createMatrix()`). The index arrays (rows and 2 dim + 1 columns per row, ghosted local
+numbering, -1 for a missing neighbour, which PETSc ignores) are built once with numpy; every
+call computes the values with numpy and inserts them in one `setValuesLocalRCV` call after
+`zeroEntries()`. MAT_NEW_NONZERO_LOCATION_ERR is switched on after the first assembly, so a
+change of structure is an error instead of a silent reallocation.
+
+Solver: KSP CG with PCHYPRE BoomerAMG, options prefix `prefix` (default "pressure_"). Tuned
+BoomerAMG settings (HMIS coarsening, ext+i interpolation, strong threshold 0.5, P_max 4,
+agg_nl 1) are put into the options database only where the user did not set that option, so
+`-pressure_pc_hypre_boomeramg_coarsen_type Falgout` or `-pressure_ksp_type gmres` win. A bad
+option value raises UsageError; a solve that does not converge raises SolverError (on all
+ranks) naming PETSc's converged reason and the iteration count. Each solve starts from the
+previous pressure.
+"""
+
+import time
+
+import numpy as np
+
+from hybrid_mp.errors import SolverError, UsageError
+from hybrid_mp.grid import AXES
+from hybrid_mp.kernels import pressure as kp
+from hybrid_mp.stack import petsc
+
+WALLS = ("free-slip", "no-slip")
+KINDS = WALLS + ("periodic", "open", "inflow")
+METHODS = ("ghost-fluid", "harmonic")
+
+# Tuned BoomerAMG settings for 1000:1 bubbly flow (../shared/reference/stack.md, pitfall 10).
+TUNED_OPTIONS = {
+    "pc_hypre_boomeramg_coarsen_type": "HMIS",
+    "pc_hypre_boomeramg_interp_type": "ext+i",
+    "pc_hypre_boomeramg_strong_threshold": "0.5",
+    "pc_hypre_boomeramg_P_max": "4",
+    "pc_hypre_boomeramg_agg_nl": "1",
+}
+SOLVER_OPTIONS = {"ksp_type": "cg", "pc_type": "hypre", "pc_hypre_type": "boomeramg"}
+
+
+def face_names(dim):
+    return [f"{AXES[d]}_{side}" for d in range(dim) for side in ("lower", "upper")]
+
+
+def reason_name(reason):
+    """PETSc's name of a KSPConvergedReason (as -ksp_converged_reason prints it)."""
+    reason = int(reason)
+    if reason == -3:
+        return "DIVERGED_ITS"  # petsc4py calls it DIVERGED_MAX_IT
+    PETSc = petsc()
+    for name in dir(PETSc.KSP.ConvergedReason):
+        if not name.startswith("_") and getattr(PETSc.KSP.ConvergedReason, name) == reason:
+            return name
+    return f"reason {reason}"
+
+
+def _petsc_message(exc):
+    """The informative line of a PETSc.Error (its str holds the PETSc call stack)."""
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    for ln in reversed(lines):
+        text = ln.split("]", 1)[1].strip() if ln.startswith("[") and "]" in ln else ln
+        if text and not text.endswith(")") and "()" not in text:
+            return text
+    return lines[0] if lines else repr(exc)
+
+
+# -- face coefficients --------------------------------------------------------------------------
+def face_coefficients(grid, phi, rho_water, rho_air, method="ghost-fluid"):
+    """1/rho on the faces of every axis from the cell-centred level set `phi` (ghosts valid).
+
+    Returns a list of `grid.dim` ghosted arrays, shapes `grid.faces[d].array_shape`.
+    ghost-fluid: theta = water fraction of the centre-to-centre segment across the face
+        (phi <= 0 is water; theta = (max(-phi_L, 0) + max(-phi_R, 0)) / (|phi_L| + |phi_R|)),
+        and the Liu-Fedkiw-Kang coefficient beta = 1 / (theta rho_water + (1 - theta) rho_air):
+        the sharp density jump seen by a 1D flux across the face (resistances in series).
+    harmonic: the harmonic mean of the two cells' sharp densities,
+        rho_f = 2 rho_L rho_R / (rho_L + rho_R), i.e. beta = (1/rho_L + 1/rho_R) / 2.
+    Faces at the edge of the ghosted block that miss one neighbour cell use the other one.
+    """
+    if method not in METHODS:
+        raise UsageError(f"face coefficient method {method!r}; allowed: {', '.join(METHODS)}")
+    if not (rho_water > 0 and rho_air > 0):
+        raise UsageError(f"densities must be > 0 (water {rho_water!r}, air {rho_air!r})")
+    cl = grid.cells
+    a = phi.data if hasattr(phi, "data") else np.asarray(phi)
+    if a.shape != cl.array_shape:
+        raise UsageError(f"phi has shape {a.shape}; expected the ghosted cell shape {cl.array_shape}")
+    out = []
+    for d in range(grid.dim):
+        fl = grid.faces[d]
+        ax = 2 - d
+        pad = [(0, 0)] * 3
+        pad[ax] = (1, 1)
+        p = np.pad(a, pad, mode="edge")  # padded index = cell local index + 1
+        off = fl.ghost_start[d] - cl.ghost_start[d]  # face local a <-> lower cell local a+off-1
+        n = fl.ghost_shape[d]
+        lo = [slice(None)] * 3
+        hi = [slice(None)] * 3
+        lo[ax] = slice(off, off + n)
+        hi[ax] = slice(off + 1, off + n + 1)
+        for e in range(3):
+            if e != d:
+                assert fl.ghost_start[e] == cl.ghost_start[e] and fl.ghost_shape[e] == cl.ghost_shape[e]
+        pl, pr = p[tuple(lo)], p[tuple(hi)]
+        assert pl.shape == fl.array_shape, (pl.shape, fl.array_shape)
+        if method == "ghost-fluid":
+            den = np.abs(pl) + np.abs(pr)
+            wet = np.maximum(-pl, 0.0) + np.maximum(-pr, 0.0)
+            theta = np.divide(wet, den, out=np.ones_like(den), where=den > 0)
+            beta = 1.0 / (theta * rho_water + (1.0 - theta) * rho_air)
+        else:
+            bl = np.where(pl <= 0, 1.0 / rho_water, 1.0 / rho_air)
+            br = np.where(pr <= 0, 1.0 / rho_water, 1.0 / rho_air)
+            beta = 0.5 * (bl + br)
+        out.append(np.ascontiguousarray(beta))
+    return out
+
+
+# -- the projection -----------------------------------------------------------------------------
+class Projection:
+    """Variable-density pressure projection on `grid` with the given `boundary` dict."""
+
+    def __init__(self, grid, boundary=None, prefix="pressure_", rtol=1e-8, tuned=True):
+        PETSc = petsc()
+        self.grid, self.prefix, self.rtol = grid, prefix, float(rtol)
+        self.boundary = self._check_boundary(grid, boundary or {})
+        self.closed = "open" not in self.boundary.values()
+        self.star = star = grid.star_cells()
+        self.pressure = grid.new_field("pressure")
+        self.stats = {}
+
+        t0 = time.perf_counter()
+        self._build_pattern()
+        self.A = star.da.createMatrix()
+        self.A.setOption(PETSc.Mat.Option.SYMMETRIC, True)
+        self.A.setOption(PETSc.Mat.Option.SYMMETRY_ETERNAL, True)
+        self.nullspace = None
+        if self.closed:
+            self.nullspace = PETSc.NullSpace().create(constant=True, comm=grid.comm)
+            self.A.setNullSpace(self.nullspace)
+        self.b = star.da.createGlobalVec()
+        self.x = star.da.createGlobalVec()
+        self.x.set(0.0)
+        self._assembled = False
+        self.pattern_s = time.perf_counter() - t0
+
+        self.ksp = ksp = PETSc.KSP().create(comm=grid.comm)
+        ksp.setOptionsPrefix(prefix)
+        opts = PETSc.Options()
+        defaults = dict(SOLVER_OPTIONS, **(TUNED_OPTIONS if tuned else {}))
+        for key, value in defaults.items():
+            if not opts.hasName(prefix + key):
+                opts.setValue(prefix + key, value)
+        ksp.setOperators(self.A)
+        ksp.setTolerances(rtol=self.rtol)
+        ksp.setInitialGuessNonzero(True)
+        try:
+            ksp.setFromOptions()
+        except PETSc.Error as exc:
+            raise UsageError(self._option_error(exc)) from None
+
+    # -- setup --------------------------------------------------------------------------------
+    @staticmethod
+    def _check_boundary(grid, boundary):
+        names = face_names(grid.dim)
+        unknown = sorted(set(boundary) - set(names))
+        if unknown:
+            raise UsageError(
+                f"boundary face {unknown[0]!r} is not a face of a {grid.dim}D box; "
+                f"allowed: {', '.join(names)}")
+        out = {}
+        for name in names:
+            d = AXES.index(name[0])
+            kind = boundary.get(name, "periodic" if grid.periodic[d] else "free-slip")
+            if kind not in KINDS:
+                raise UsageError(f"boundary {name} = {kind!r}; allowed: {', '.join(KINDS)}")
+            if (kind == "periodic") != grid.periodic[d]:
+                raise UsageError(
+                    f"boundary {name} = {kind!r} but the grid's {AXES[d]} axis is "
+                    f"{'periodic' if grid.periodic[d] else 'not periodic'}")
+            out[name] = kind
+        return out
+
+    def _build_pattern(self):
+        """Row and column index arrays (ghosted local numbering of the star DMDA), once."""
+        g, star, cl = self.grid, self.star, self.grid.cells
+        dim = g.dim
+        sgx, sgy, _ = star.ghost_shape
+        own = star.own_shape
+        # global cell index of every owned cell, (z, y, x) broadcast
+        I = [np.arange(star.own_start[d], star.own_start[d] + own[d]) for d in range(3)]
+        gi = [I[d].reshape([-1 if 2 - d == ax else 1 for ax in range(3)]) for d in range(3)]
+        shape = own[::-1]
+        loc = [gi[d] - star.ghost_start[d] for d in range(3)]
+        stride = (1, sgx, sgx * sgy)
+        row = np.broadcast_to(sum(loc[d] * stride[d] for d in range(3)), shape).ravel()
+        n = row.size
+        itype = petsc().IntType
+        cols = np.full((n, 2 * dim + 1), -1, dtype=itype)
+        cols[:, 0] = row
+        # neighbour columns (slot 1 + 2 d + side); none across a non-periodic boundary
+        for d in range(dim):
+            for s in (0, 1):
+                if g.periodic[d]:
+                    nb = np.ones(n, dtype=bool)
+                else:
+                    edge = gi[d] == (0 if s == 0 else g.n[d] - 1)
+                    nb = ~np.broadcast_to(edge, shape).ravel()
+                cols[nb, 1 + 2 * d + s] = row[nb] + stride[d] * (1 if s else -1)
+        # parameters of the values kernel
+        self._off = np.zeros((3, 3), dtype=np.int64)
+        for d in range(dim):
+            for e in range(3):
+                self._off[d, e] = star.own_start[e] - g.faces[d].ghost_start[e]
+        self._own = np.array(own, dtype=np.int64)
+        self._n = np.array(g.n, dtype=np.int64)
+        self._start = np.array(star.own_start, dtype=np.int64)
+        code = {"open": kp.DIRICHLET, "periodic": kp.INTERIOR}
+        self._lo_kind = np.array(
+            [code.get(self.boundary[f"{AXES[d]}_lower"], kp.NEUMANN) for d in range(dim)]
+            + [kp.INTERIOR] * (3 - dim), dtype=np.int64)
+        self._hi_kind = np.array(
+            [code.get(self.boundary[f"{AXES[d]}_upper"], kp.NEUMANN) for d in range(dim)]
+            + [kp.INTERIOR] * (3 - dim), dtype=np.int64)
+        self._rows = row.astype(itype).reshape(n, 1)
+        self._cols = cols
+        self._vals = np.zeros(cols.shape, dtype=petsc().ScalarType)
+        self.entries = int((cols >= 0).sum())
+
+    def _option_error(self, exc):
+        PETSc = petsc()
+        given = {k: v for k, v in PETSc.Options().getAll().items() if k.startswith(self.prefix)}
+        listed = " ".join(f"-{k} {v}".strip() for k, v in sorted(given.items()))
+        return (f"pressure solver: PETSc rejected an option under the prefix -{self.prefix}: "
+                f"{_petsc_message(exc)} (options: {listed or 'none'})")
+
+    # -- assembly -----------------------------------------------------------------------------
+    def assemble(self, beta):
+        """Insert the operator's values for face coefficients `beta` (same pattern every time)."""
+        PETSc = petsc()
+        g = self.grid
+        if len(beta) != g.dim:
+            raise UsageError(f"beta has {len(beta)} arrays; expected {g.dim}")
+        arrays = []
+        for d in range(g.dim):
+            b = np.asarray(beta[d], dtype=float)
+            if b.shape != g.faces[d].array_shape:
+                raise UsageError(
+                    f"beta[{d}] has shape {b.shape}; expected {g.faces[d].array_shape}")
+            arrays.append(np.ascontiguousarray(b))
+        while len(arrays) < 3:
+            arrays.append(_DUMMY)
+        vals = self._vals
+        kp.operator_values(vals, *arrays, self._off, self._own, self._n, self._start,
+                           self._lo_kind, self._hi_kind, g.dim)
+        A = self.A
+        if self._assembled:
+            A.zeroEntries()
+        A.setValuesLocalRCV(self._rows, self._cols, vals, addv=PETSc.InsertMode.INSERT_VALUES)
+        A.assemble()
+        if not self._assembled:
+            A.setOption(PETSc.Mat.Option.NEW_NONZERO_LOCATION_ERR, True)
+            A.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
+            self._assembled = True
+
+    # -- divergence and projection ------------------------------------------------------------
+    def _face_slices(self, d):
+        """Slices (z, y, x) into the ghosted face array of axis d: lower and upper faces of the
+        owned cells."""
+        g = self.grid
+        cl, fl = g.cells, g.faces[d]
+        ax = 2 - d
+        lo, hi = [], []
+        for e in range(3):
+            start = cl.own_start[e] - fl.ghost_start[e]
+            n = cl.own_shape[e]
+            lo.append(slice(start, start + n))
+            hi.append(slice(start + 1, start + n + 1) if e == d else slice(start, start + n))
+        return tuple(lo[::-1]), tuple(hi[::-1])
+
+    def _flux_sum(self, velocity):
+        """sum_d (u_hi - u_lo) on the owned cells (h times the divergence)."""
+        g = self.grid
+        out = np.zeros(g.cells.own_shape[::-1])
+        for d in range(g.dim):
+            lo, hi = self._face_slices(d)
+            u = velocity[d].data
+            out += u[hi] - u[lo]
+        return out
+
+    def divergence(self, velocity):
+        """The discrete divergence on the owned cells, (z, y, x)."""
+        return self._flux_sum(velocity) / self.grid.h
+
+    def _boundary_plane(self, d, side, layout):
+        """Local index of the boundary face plane on axis d of `layout` if this rank holds it."""
+        g = self.grid
+        if g.periodic[d]:
+            return None
+        gidx = 0 if side == "lower" else g.n[d]
+        a = gidx - layout.ghost_start[d]
+        if side == "lower" and layout.own_start[d] != 0:
+            return None
+        if side == "upper" and layout.own_start[d] + layout.own_shape[d] != g.n[d] + 1:
+            return None
+        return a
+
+    def _set_wall_faces(self, velocity):
+        """Zero the normal velocity on wall faces (owned planes, all local rows)."""
+        for d in range(self.grid.dim):
+            lay = self.grid.faces[d]
+            for side in ("lower", "upper"):
+                if self.boundary[f"{AXES[d]}_{side}"] in WALLS:
+                    a = self._boundary_plane(d, side, lay)
+                    if a is not None:
+                        idx = [slice(None)] * 3
+                        idx[2 - d] = a
+                        velocity[d].data[tuple(idx)] = 0.0
+
+    def project(self, velocity, beta, dt):
+        """Make `velocity` discretely divergence-free in place; return the solve's stats."""
+        PETSc = petsc()
+        g = self.grid
+        if not dt > 0:
+            raise UsageError(f"projection dt = {dt!r}; allowed: a number > 0")
+        h = g.h
+        comm = g.comm
+        t0 = time.perf_counter()
+        self.assemble(beta)
+        t1 = time.perf_counter()
+
+        self._set_wall_faces(velocity)
+        rhs = self.b.getArray().reshape(self.star.own_shape[::-1])
+        rhs[...] = self._flux_sum(velocity) * (-h / dt)
+        if self.nullspace is not None:
+            self.nullspace.remove(self.b)
+
+        ksp = self.ksp
+        self._warm_start()
+        try:
+            ksp.setUp()
+            t2 = time.perf_counter()
+            ksp.solve(self.b, self.x)
+        except PETSc.Error as exc:
+            its = ksp.getIterationNumber()
+            reason = ksp.getConvergedReason()
+            if reason < 0:
+                raise SolverError(
+                    f"pressure solve (-{self.prefix}) failed: {reason_name(reason)} after {its} "
+                    f"iterations ({_petsc_message(exc)})") from None
+            raise UsageError(self._option_error(exc)) from None
+        t3 = time.perf_counter()
+        its = ksp.getIterationNumber()
+        reason = int(ksp.getConvergedReason())
+        res = float(ksp.getResidualNorm())
+        if reason < 0:
+            raise SolverError(
+                f"pressure solve (-{self.prefix}) did not converge: {reason_name(reason)} after "
+                f"{its} iterations (residual norm {res:.3e}, rtol {ksp.getTolerances()[0]:g})")
+        if self.nullspace is not None:
+            self.nullspace.remove(self.x)
+
+        p = self.pressure
+        p.owned[...] = self.x.getArray().reshape(self.star.own_shape[::-1])
+        p.update_ghosts()
+        self._correct(velocity, beta, dt)
+        self.refresh_velocity_ghosts(velocity)
+        div_max = comm.allreduce(float(np.abs(self.divergence(velocity)).max(initial=0.0)),
+                                 op=_mpi_max())
+        self.stats = {
+            "iterations": int(its), "residual": res, "reason": reason, "div_max": div_max,
+            "assembly_s": t1 - t0, "setup_s": t2 - t1, "solve_s": t3 - t2,
+        }
+        return self.stats
+
+    def _warm_start(self):
+        """Start from the previous pressure unless it is a worse guess than zero."""
+        if self.x.norm() == 0.0:
+            return
+        r = self.b.duplicate()
+        self.A.mult(self.x, r)
+        r.aypx(-1.0, self.b)  # r = b - A x
+        if r.norm() >= self.b.norm():
+            self.x.set(0.0)
+        r.destroy()
+
+    def _correct(self, velocity, beta, dt):
+        """u <- u - dt beta grad p on the owned faces that are not walls or inflow faces."""
+        g = self.grid
+        h = g.h
+        cl = g.cells
+        p = self.pressure.data
+        for d in range(g.dim):
+            fl = g.faces[d]
+            ax = 2 - d
+            u = velocity[d].data
+            fo = fl.owned
+            hi = list(cl.owned)
+            lo = list(cl.owned)
+            s = fl.own_start[d] - cl.ghost_start[d]  # cell local index above the first face
+            n = fl.own_shape[d]
+            hi[ax] = slice(s, s + n)
+            lo[ax] = slice(s - 1, s - 1 + n)
+            grad = (p[tuple(hi)] - p[tuple(lo)]) / h
+            bf = np.asarray(beta[d])[fo]
+            for side in ("lower", "upper"):
+                kind = self.boundary[f"{AXES[d]}_{side}"]
+                a = self._boundary_plane(d, side, fl)
+                if a is None:
+                    continue
+                k = a - fo[ax].start  # plane index inside the owned face block
+                idx = [slice(None)] * 3
+                idx[ax] = k
+                idx = tuple(idx)
+                if kind == "open":  # p = 0 on the face, half a cell from the centre
+                    cidx = list(cl.owned)
+                    cidx[ax] = (0 if side == "lower" else g.n[d] - 1) - cl.ghost_start[d]
+                    pc = p[tuple(cidx)]
+                    grad[idx] = 2.0 * pc / h if side == "lower" else -2.0 * pc / h
+                else:  # walls and inflow: keep the face value
+                    grad[idx] = 0.0
+            u[fo] -= dt * bf * grad
+
+    def refresh_velocity_ghosts(self, velocity):
+        """Refresh ghosts like MACVelocity.update_ghosts, but keep the normal velocity on open
+        and inflow faces (Field.fill_wall_ghosts would zero it) and extend it linearly (odd
+        about the face value) into the ghosts beyond."""
+        g = self.grid
+        for d, comp in enumerate(velocity.components):
+            kinds = [self.boundary[f"{AXES[d]}_{s}"] for s in ("lower", "upper")]
+            if all(k in WALLS or k == "periodic" for k in kinds):
+                comp.update_ghosts()
+                continue
+            lay = comp.layout
+            lay.da.localToLocal(comp.local, comp.local)
+            bc = comp.bc
+            comp.bc = tuple("even" if e == d else bc[e] for e in range(3))
+            try:
+                comp.fill_wall_ghosts()
+            finally:
+                comp.bc = bc
+            ax = 2 - d
+            data = comp.data
+            for side, kind in zip(("lower", "upper"), kinds):
+                a = self._boundary_plane(d, side, lay)
+                if a is None:
+                    continue
+                nghost = a if side == "lower" else lay.ghost_shape[d] - 1 - a
+                step = -1 if side == "lower" else 1
+                plane = [slice(None)] * 3
+                plane[ax] = a
+                face = data[tuple(plane)].copy()
+                if kind in WALLS:
+                    face[...] = 0.0
+                    data[tuple(plane)] = 0.0
+                for k in range(1, nghost + 1):
+                    ghost = [slice(None)] * 3
+                    ghost[ax] = a + step * k
+                    # even mirror left data[a + step k] = data[a - step k]; make it odd about face
+                    data[tuple(ghost)] = 2.0 * face - data[tuple(ghost)]
+        return velocity
+
+
+_DUMMY = np.zeros((1, 1, 1))
+
+
+def _mpi_max():
+    from mpi4py import MPI
+
+    return MPI.MAX

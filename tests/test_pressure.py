@@ -1,0 +1,364 @@
+"""Pressure projection: divergence, hydrostatics, partition independence, errors, reassembly."""
+
+import re
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from hybrid_mp.errors import SolverError, UsageError
+from hybrid_mp.grid import Grid
+from hybrid_mp.pressure import Projection, face_coefficients
+from hybrid_mp.stack import petsc
+
+from conftest import MPI_ENV, ROOT
+
+RHO_W, RHO_A = 1000.0, 1.0
+DT, G = 0.01, 9.81
+
+
+def _bubble_phi(grid, centre=(0.45, 0.4, 0.55), radius=0.2):
+    """An air bubble (phi > 0 inside) in water."""
+    phi = grid.new_field("phi")
+    X = grid.coordinates(grid.cells)
+    r = np.sqrt(sum((x - c) ** 2 for x, c in zip(X[: grid.dim], centre)))
+    phi.data[...] = radius - r
+    phi.update_ghosts()
+    return phi
+
+
+def _random_velocity(grid, seed=0):
+    u = grid.new_velocity()
+    rng = np.random.default_rng(seed + grid.comm.rank)
+    for c in u.components:
+        c.owned[...] = rng.standard_normal(c.owned.shape)
+    u.update_ghosts()
+    return u
+
+
+def _grid(dim, res=None, periodic=None):
+    return Grid((1.0,) * dim, res or (64 if dim == 2 else 24), periodic=periodic)
+
+
+# (1) divergence after projection ----------------------------------------------------------------
+CASES = [
+    (2, {}, None),  # closed box: null space
+    (2, {"y_upper": "open"}, None),
+    (2, {}, (True, False)),  # periodic x, walls in y (closed)
+    (2, {"y_upper": "open", "y_lower": "no-slip"}, (True, False)),
+    (3, {}, None),
+    (3, {"z_upper": "open"}, None),
+]
+
+
+@pytest.mark.parametrize("method", ["ghost-fluid", "harmonic"])
+@pytest.mark.parametrize("dim,boundary,periodic", CASES)
+def test_projection_is_divergence_free(dim, boundary, periodic, method):
+    g = _grid(dim, periodic=periodic)
+    phi = _bubble_phi(g)
+    beta = face_coefficients(g, phi, RHO_W, RHO_A, method)
+    u = _random_velocity(g)
+    scale = u.max_component() / g.h
+    div0 = np.abs(Projection(g, boundary).divergence(u)).max()
+    assert div0 > 0.1 * scale  # a strongly divergent u*
+    proj = Projection(g, boundary, rtol=1e-10)
+    stats = proj.project(u, beta, DT)
+    assert stats["reason"] > 0 and 0 < stats["iterations"] <= 40
+    div = np.abs(proj.divergence(u)).max()
+    assert div == pytest.approx(stats["div_max"], rel=1e-12, abs=1e-300)
+    assert div < 1e-9 * scale, (div / scale, stats)
+    assert proj.closed == ("open" not in boundary.values())
+    if proj.closed:  # the pressure is defined up to a constant: zero mean
+        p = proj.pressure
+        mean = p.sum() / np.prod(g.n)
+        assert abs(mean) < 1e-10 * np.abs(p.owned).max()
+    # wall faces keep zero normal velocity, open faces carry the outflow
+    for d in range(dim):
+        if periodic and periodic[d]:
+            continue
+        a = u[d].data
+        ax = 2 - d
+        first = -g.faces[d].ghost_start[d]
+        last = first + g.n[d]
+        for side, idx in (("lower", first), ("upper", last)):
+            kind = boundary.get(f"{'xyz'[d]}_{side}", "free-slip")
+            plane = np.take(a, idx, axis=ax)
+            if kind == "open":
+                assert np.abs(plane).max() > 1e-3
+            else:
+                assert np.abs(plane).max() == 0.0
+
+
+def test_inflow_face_keeps_its_velocity():
+    g = _grid(2, 48)
+    phi = _bubble_phi(g)
+    beta = face_coefficients(g, phi, RHO_W, RHO_A)
+    u = _random_velocity(g, seed=4)
+    inflow = 0.5 * (1 + np.sin(np.pi * g.coordinates(g.faces[0])[1]))  # profile along y
+    first = -g.faces[0].ghost_start[0]
+    u[0].data[:, :, first] = inflow[:, :, 0]
+    proj = Projection(g, {"x_lower": "inflow", "x_upper": "open"}, rtol=1e-10)
+    stats = proj.project(u, beta, DT)
+    assert stats["div_max"] < 1e-9 * u.max_component() / g.h
+    rows = g.faces[0].owned[1]  # owned y rows (y ghosts beyond the walls are mirrored)
+    np.testing.assert_array_equal(u[0].data[:, rows, first], inflow[:, rows, 0])
+    # ghosts beyond the inflow face: odd about the face value (linear extension)
+    np.testing.assert_allclose(u[0].data[:, :, first - 1] + u[0].data[:, :, first + 1],
+                               2 * u[0].data[:, :, first], atol=1e-12)
+    # what comes in goes out through the open face
+    o = g.faces[0].owned
+    flux_in = u[0].data[o][:, :, 0].sum()
+    flux_out = u[0].data[o][:, :, -1].sum()
+    assert flux_out == pytest.approx(flux_in, rel=1e-8)
+
+
+# (2) hydrostatics -----------------------------------------------------------------------------
+@pytest.mark.parametrize("method", ["ghost-fluid", "harmonic"])
+@pytest.mark.parametrize("dim,top", [(2, "free-slip"), (2, "open"), (3, "free-slip"), (3, "open")])
+def test_hydrostatic_pool_stays_at_rest(dim, top, method):
+    """Water below 0.6 (vertical = last axis), air above; u* = -dt g on the vertical faces."""
+    g = _grid(dim, 32)
+    up = dim - 1
+    phi = g.new_field("phi")
+    phi.data[...] = g.coordinates(g.cells)[up] - 0.6
+    phi.update_ghosts()
+    u = g.new_velocity()
+    u[up].owned[...] = -DT * G
+    u.update_ghosts()  # walls: zero normal velocity
+    proj = Projection(g, {f"{'xyz'[up]}_upper": top}, rtol=1e-12)
+    stats = proj.project(u, face_coefficients(g, phi, RHO_W, RHO_A, method), DT)
+    assert u.max_component() < 1e-8 * G * DT, (u.max_component() / (G * DT), stats)
+    # the pressure increases downwards by rho g h per water cell
+    p = proj.pressure.owned
+    steps = -np.diff(p, axis=2 - up)
+    lower = np.take(steps, range(0, 10), axis=2 - up)  # deep in the water (0.6 / h > 11 cells)
+    np.testing.assert_allclose(lower, RHO_W * G * g.h, rtol=1e-6)
+
+
+# (3) 1 rank vs 2 ranks --------------------------------------------------------------------------
+MPI_SCRIPT = textwrap.dedent("""
+    import sys
+    import numpy as np
+    from hybrid_mp.stack import init_petsc
+    init_petsc([])
+    from hybrid_mp.errors import SolverError
+    from hybrid_mp.grid import Grid
+    from hybrid_mp.pressure import Projection, face_coefficients
+
+    out = sys.argv[1]
+
+    def gather(grid, field):
+        comm = grid.comm
+        parts = comm.gather((field.layout.owned_global, field.owned.copy()), root=0)
+        if comm.rank:
+            return None
+        a = np.zeros(field.layout.global_shape[::-1])
+        for sl, v in parts:
+            a[sl] = v
+        return a
+
+    for name, dim, res, periodic, boundary in [
+        ("closed2d", 2, 40, None, {}),
+        ("open3d", 3, 20, (True, False, False), {"z_upper": "open", "z_lower": "no-slip"}),
+    ]:
+        g = Grid((1.0,) * dim, res, periodic=periodic)
+        phi = g.new_field("phi")
+        X = g.coordinates(g.cells)
+        centre = (0.45, 0.4, 0.55)
+        phi.data[...] = 0.2 - np.sqrt(sum((x - c) ** 2 for x, c in zip(X[:dim], centre)))
+        phi.update_ghosts()
+        u = g.new_velocity()
+        for d, c in enumerate(u.components):  # an analytic u*, the same on any partition
+            Xf = g.coordinates(c.layout)
+            c.data[...] = np.sin(3 * Xf[0] + d) * np.cos(2 * Xf[1] - d) + (d == dim - 1) * -0.1
+            if dim == 3:
+                c.data[...] *= np.cos(Xf[2] + 0.5 * d)
+        u.update_ghosts()
+        proj = Projection(g, boundary, rtol=1e-11)
+        stats = proj.project(u, face_coefficients(g, phi, 1000.0, 1.0), 0.01)
+        p = gather(g, proj.pressure)
+        vel = [gather(g, c) for c in u.components]
+        if g.comm.rank == 0:
+            np.save(f"{out}_{name}_p.npy", p)
+            for d, v in enumerate(vel):
+                np.save(f"{out}_{name}_u{d}.npy", v)
+            print(name, stats["iterations"], stats["div_max"], flush=True)
+
+    # a forced failure raises SolverError on every rank
+    from hybrid_mp.stack import petsc
+    petsc().Options()["mpifail_ksp_max_it"] = 1
+    g = Grid((1.0, 1.0), 32)
+    phi = g.new_field("phi")
+    phi.data[...] = 0.2 - np.sqrt(sum((x - 0.5) ** 2 for x in g.coordinates(g.cells)[:2]))
+    phi.update_ghosts()
+    u = g.new_velocity()
+    u[0].owned[...] = np.sin(7 * g.coordinates(g.faces[0], ghosted=False)[1])
+    u.update_ghosts()
+    proj = Projection(g, {}, prefix="mpifail_", rtol=1e-12)
+    try:
+        proj.project(u, face_coefficients(g, phi, 1000.0, 1.0), 0.01)
+    except SolverError as exc:  # one file per rank (printed lines of two ranks can interleave)
+        with open(f"{out}_fail{g.comm.rank}.txt", "w") as f:
+            f.write(str(exc))
+""")
+
+
+@pytest.mark.mpi
+def test_one_and_two_ranks_agree(mpi_script, tmp_path):
+    runner = mpi_script(MPI_SCRIPT, "proj_mpi.py")
+    out1 = runner(nprocs=1, timeout=180, args=[tmp_path / "r1"])
+    out2 = runner(nprocs=2, timeout=180, args=[tmp_path / "r2"])
+    for n in (1, 2):
+        for rank in range(n):
+            msg = (tmp_path / f"r{n}_fail{rank}.txt").read_text()
+            assert "DIVERGED_ITS" in msg and "after 1 iterations" in msg, msg
+    assert "closed2d" in out1 and "open3d" in out2
+    for name in ("closed2d", "open3d"):
+        p1, p2 = (np.load(tmp_path / f"r{n}_{name}_p.npy") for n in (1, 2))
+        assert np.abs(p1).max() > 0
+        np.testing.assert_allclose(p2, p1, rtol=0, atol=1e-7 * np.abs(p1).max())
+        for d in range(2 if name == "closed2d" else 3):
+            u1, u2 = (np.load(tmp_path / f"r{n}_{name}_u{d}.npy") for n in (1, 2))
+            np.testing.assert_allclose(u2, u1, rtol=0, atol=1e-8 * max(np.abs(u1).max(), 1.0))
+
+
+# (4) errors -----------------------------------------------------------------------------------
+def test_bad_option_value_is_a_usage_error():
+    PETSc = petsc()
+    PETSc.Options()["bad_ksp_type"] = "nonsense"
+    try:
+        with pytest.raises(UsageError) as info:
+            Projection(_grid(2, 16), {}, prefix="bad_")
+    finally:
+        PETSc.Options().delValue("bad_ksp_type")
+    msg = str(info.value)
+    assert "\n" not in msg
+    assert "-bad_" in msg and "nonsense" in msg and "Unable to find requested KSP type" in msg
+
+
+def test_bad_option_on_the_command_line_gives_one_line():
+    code = textwrap.dedent("""
+        import sys
+        from hybrid_mp.stack import init_petsc
+        init_petsc(sys.argv[1:])
+        from hybrid_mp.errors import UsageError
+        from hybrid_mp.grid import Grid
+        from hybrid_mp.pressure import Projection
+        try:
+            Projection(Grid((1.0, 1.0), 8), {})
+        except UsageError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            sys.exit(2)
+    """)
+    proc = subprocess.run(
+        [sys.executable, "-c", code, "-pressure_pc_hypre_boomeramg_coarsen_type", "Nonsense"],
+        capture_output=True, text=True, timeout=120, cwd=ROOT, env=dict(__import__("os").environ, **MPI_ENV))
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert "-pressure_" in lines[0] and "Nonsense" in lines[0]
+
+
+def test_user_options_win_over_tuned_defaults(tmp_path):
+    PETSc = petsc()
+    opts = PETSc.Options()
+    opts["ovr_ksp_type"] = "gmres"
+    opts["ovr_pc_hypre_boomeramg_coarsen_type"] = "Falgout"
+    proj = Projection(_grid(2, 16), {}, prefix="ovr_")
+    assert proj.ksp.getType() == "gmres"
+    assert opts.getString("ovr_pc_hypre_boomeramg_coarsen_type") == "Falgout"
+    assert opts.getString("ovr_pc_hypre_boomeramg_interp_type") == "ext+i"  # a tuned default
+    proj.project(_random_velocity(proj.grid), face_coefficients(
+        proj.grid, _bubble_phi(proj.grid), RHO_W, RHO_A), DT)
+    path = tmp_path / "ksp.txt"
+    viewer = PETSc.Viewer().createASCII(str(path), comm=PETSc.COMM_SELF)
+    proj.ksp.view(viewer)
+    viewer.destroy()
+    text = path.read_text()
+    assert re.search(r"Coarsen type +Falgout", text) and re.search(r"Interpolation type +ext\+i", text), text
+    # the default prefix gets the tuned settings
+    proj = Projection(_grid(2, 16), {}, prefix="tuned_")
+    assert proj.ksp.getType() == "cg" and proj.ksp.getPC().getType() == "hypre"
+    assert opts.getString("tuned_pc_hypre_boomeramg_coarsen_type") == "HMIS"
+
+
+@pytest.mark.parametrize("error_if_not_converged", [False, True])
+def test_non_convergence_raises_solver_error(error_if_not_converged):
+    PETSc = petsc()
+    prefix = f"fail{int(error_if_not_converged)}_"
+    opts = PETSc.Options()
+    opts[prefix + "ksp_max_it"] = 1
+    if error_if_not_converged:
+        opts[prefix + "ksp_error_if_not_converged"] = None
+    g = _grid(2, 32)
+    proj = Projection(g, {}, prefix=prefix, rtol=1e-12)
+    with pytest.raises(SolverError) as info:
+        proj.project(_random_velocity(g), face_coefficients(g, _bubble_phi(g), RHO_W, RHO_A), DT)
+    msg = str(info.value)
+    assert "DIVERGED_ITS" in msg and "after 1 iterations" in msg and "\n" not in msg
+
+
+def test_bad_boundary_is_a_usage_error():
+    g = _grid(2, 8)
+    with pytest.raises(UsageError, match="z_upper"):
+        Projection(g, {"z_upper": "open"})
+    with pytest.raises(UsageError, match="allowed"):
+        Projection(g, {"x_lower": "outflow"})
+    with pytest.raises(UsageError, match="periodic"):
+        Projection(g, {"x_lower": "periodic"})
+    with pytest.raises(UsageError, match="method"):
+        face_coefficients(g, _bubble_phi(g), RHO_W, RHO_A, "arithmetic")
+
+
+# (5) values-only reassembly -------------------------------------------------------------------
+@pytest.mark.parametrize("dim", [2, 3])
+def test_reassembly_keeps_the_structure(dim):
+    PETSc = petsc()
+    g = _grid(dim, 48 if dim == 2 else 20)
+    boundary = {f"{'xyz'[dim - 1]}_upper": "open"}
+    proj = Projection(g, boundary, rtol=1e-11)
+    A = proj.A
+    u = _random_velocity(g, seed=1)
+    proj.project(u, face_coefficients(g, _bubble_phi(g), RHO_W, RHO_A), DT)
+    info1 = A.getInfo()
+    # a different bubble: new values, same pattern
+    beta2 = face_coefficients(g, _bubble_phi(g, centre=(0.6, 0.3, 0.4), radius=0.15),
+                              RHO_W, RHO_A)
+    u2 = _random_velocity(g, seed=2)
+    u_fresh = _random_velocity(g, seed=2)
+    stats = proj.project(u2, beta2, DT)
+    info2 = A.getInfo()
+    assert proj.A is A and proj.ksp.getOperators()[0].handle == A.handle
+    assert info2["nz_allocated"] == info1["nz_allocated"] and info2["nz_used"] == info1["nz_used"]
+    assert info2["mallocs"] == 0
+    assert info2["assemblies"] > info1["assemblies"]
+    assert stats["div_max"] < 1e-9 * u_fresh.max_component() / g.h
+    # same answer as a fresh projection with beta2
+    fresh = Projection(g, boundary, rtol=1e-11)
+    fresh.project(u_fresh, beta2, DT)
+    pmax = np.abs(fresh.pressure.owned).max()
+    np.testing.assert_allclose(proj.pressure.owned, fresh.pressure.owned, atol=1e-7 * pmax)
+    for a, b in zip(u2.components, u_fresh.components):
+        np.testing.assert_allclose(a.owned, b.owned, atol=1e-8 * u_fresh.max_component())
+    # a structure change is caught, not silently reallocated
+    rstart = A.getOwnershipRange()[0]
+    with pytest.raises(PETSc.Error):
+        A.setValue(rstart, rstart + 5, 1.0)
+        A.assemble()
+
+
+def test_warm_start_uses_the_previous_pressure():
+    g = _grid(2, 64)
+    phi = _bubble_phi(g)
+    beta = face_coefficients(g, phi, RHO_W, RHO_A)
+    proj = Projection(g, {"y_upper": "open"}, rtol=1e-8)
+    up = g.dim - 1
+    its = []
+    for _ in range(2):  # the same u* twice: the second solve starts at the answer
+        u = g.new_velocity()
+        u[up].owned[...] = -DT * G
+        u.update_ghosts()
+        its.append(proj.project(u, beta, DT)["iterations"])
+    assert its[1] < its[0], its
