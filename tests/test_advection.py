@@ -1,5 +1,7 @@
 """Advection: orders of accuracy, limiter bounds, 2D and 3D, walls and periodic, MPI agreement."""
 
+import re
+
 import numpy as np
 import pytest
 
@@ -306,7 +308,7 @@ try:
     Advector(g, "maccormack").advect_scalar(f, vel, g.h)
     print(f"rank {g.comm.rank}: no error")
 except SolverError as exc:
-    print(f"rank {g.comm.rank}: SolverError: {exc}")
+    print(f"rank {g.comm.rank}: SolverError: {exc}", flush=True)
 """
 
 
@@ -314,6 +316,9 @@ except SolverError as exc:
 def test_too_large_dt_raises_on_all_ranks(mpi_script):
     out = mpi_script(MPI_ERROR)(nprocs=2, timeout=120)
     print(out)
-    lines = [l for l in out.splitlines() if l.startswith("rank") and "Error" in l or "no error" in l]
-    assert len(lines) == 2 and all("SolverError: advection back-trace left the ghost block" in l for l in lines)
-    assert all("CFL 6 " in l and "the grid has 3" in l for l in lines)
+    # two processes share the pipe: lines may interleave, so match the messages, not lines
+    raised = re.findall(r"rank (\d): SolverError: advection back-trace left the ghost block at "
+                        r"\d+ point\(s\): CFL 6 \(max \|u_d\| dt / h\) needs ghost width 8, "
+                        r"the grid has 3", out)
+    assert sorted(raised) == ["0", "1"], out
+    assert "no error" not in out
