@@ -140,8 +140,8 @@ def base_schema():
         },
         "levelset": {
             "reinit_every": Param(1, "int", "reinitialise phi every N steps (0: never)", low=0),
-            "reinit_band": Param(0.0, "float", "distances needed within this many cells of the "
-                                 "interface (0: whole domain)", low=0.0),
+            "reinit_band": Param(8.0, "float", "distances needed within this many cells of the "
+                                 "interface; |phi| is clamped beyond (0: whole domain)", low=0.0),
         },
         "output": {
             "frames": Param(20, "int", "output frames over [0, t_end] (besides frame 0)", low=1),
