@@ -105,3 +105,12 @@ def test_bad_input_under_mpirun_is_one_line_and_does_not_hang():
     lines = [line for line in err.splitlines() if line.startswith("hybrid-mp:")]
     assert len(lines) == 1 and "grid.resolution" in lines[0], err
     assert "Traceback" not in err
+
+
+def test_docs_list_every_config_key():
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "scenes.md").read_text()
+    missing = [f"{s}.{k}" for s, ps in cfg.base_schema().items() for k in ps
+               if f"`{s}.{k}`" not in text]
+    assert not missing, f"docs/scenes.md lacks {missing}"
