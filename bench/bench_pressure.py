@@ -5,7 +5,10 @@
 
 Columns: pattern = Projection() (matrix from the star DMDA, index arrays, KSP options);
 1st assembly = first insertion of values; assembly = values-only reassembly inside project()
-(what every time step pays); setup = KSPSetUp (BoomerAMG hierarchy); solve = KSPSolve.
+(what every time step pays); setup = KSPSetUp (BoomerAMG hierarchy); solve = KSPSolve;
+CPU s = this rank's process time (user + system) of the whole project() call, which is less
+sensitive than wall time to other jobs sharing the cores. Set OMP_NUM_THREADS=1: hypre is
+built with OpenMP here and otherwise oversubscribes the cores.
 
 Scene: unit cube, closed box (free-slip walls, constant null space), y up, water below
 y = 0.6 with 30 spherical air bubbles (radii 0.03 to 0.08, fixed seed) inside the water,
@@ -17,10 +20,13 @@ options go to PETSc (e.g. -pressure_pc_hypre_boomeramg_coarsen_type Falgout).
 """
 
 import argparse
+import os
 import sys
 import time
 
-import numpy as np
+os.environ.setdefault("OMP_NUM_THREADS", "1")  # before PETSc/hypre (OpenMP) load
+
+import numpy as np  # noqa: E402
 
 
 def scene_phi(grid, seed=7, bubbles=30, level=0.6):
@@ -54,7 +60,9 @@ def run_case(grid, phi, prefix, tuned, dt=1e-3, gravity=9.81, seed=3):
         if d == 1:
             c.owned[...] -= dt * gravity
     u.update_ghosts()
+    c0 = time.process_time()
     stats = proj.project(u, beta, dt)
+    cpu = time.process_time() - c0  # this rank's CPU time (user + system) of the whole call
     from mpi4py import MPI
 
     out = dict(stats)
@@ -62,6 +70,7 @@ def run_case(grid, phi, prefix, tuned, dt=1e-3, gravity=9.81, seed=3):
         out[key] = comm.allreduce(stats[key], op=MPI.MAX)
     out["pattern_s"] = comm.allreduce(t_pattern, op=MPI.MAX)
     out["first_s"] = comm.allreduce(t_first, op=MPI.MAX)
+    out["cpu_s"] = comm.allreduce(cpu, op=MPI.MAX)
     out["div_rel"] = stats["div_max"] * grid.h / max(u.max_component(), 1e-300)
     proj.ksp.destroy()
     proj.A.destroy()
@@ -98,14 +107,14 @@ def main(argv=None):
     if comm.rank == 0:
         print(f"ranks: {comm.size}")
         head = ("size", "AMG", "its", "pattern s", "1st assembly s", "assembly s", "setup s", "solve s",
-                "setup+solve s", "assembly/solve", "max|div| h/max|u|")
+                "setup+solve s", "CPU s of project()", "assembly/solve", "max|div| h/max|u|")
         print("| " + " | ".join(head) + " |")
         print("|" + "---|" * len(head))
         for n, name, r in rows:
             cells = (f"{n}^3", name, str(r["iterations"]), f"{r['pattern_s']:.2f}",
                      f"{r['first_s']:.3f}",
                      f"{r['assembly_s']:.3f}", f"{r['setup_s']:.2f}", f"{r['solve_s']:.2f}",
-                     f"{r['setup_s'] + r['solve_s']:.2f}",
+                     f"{r['setup_s'] + r['solve_s']:.2f}", f"{r['cpu_s']:.2f}",
                      f"{100 * r['assembly_s'] / r['solve_s']:.1f}%", f"{r['div_rel']:.1e}")
             print("| " + " | ".join(cells) + " |")
 

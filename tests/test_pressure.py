@@ -127,7 +127,7 @@ def test_hydrostatic_pool_stays_at_rest(dim, top, method):
     u = g.new_velocity()
     u[up].owned[...] = -DT * G
     u.update_ghosts()  # walls: zero normal velocity
-    proj = Projection(g, {f"{'xyz'[up]}_upper": top}, rtol=1e-12)
+    proj = Projection(g, {f"{'xyz'[up]}_upper": top}, rtol=1e-10)
     stats = proj.project(u, face_coefficients(g, phi, RHO_W, RHO_A, method), DT)
     assert u.max_component() < 1e-8 * G * DT, (u.max_component() / (G * DT), stats)
     # the pressure increases downwards by rho g h per water cell

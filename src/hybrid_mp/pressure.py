@@ -32,8 +32,10 @@ change of structure is an error instead of a silent reallocation.
 
 Solver: KSP CG with PCHYPRE BoomerAMG, options prefix `prefix` (default "pressure_"). Tuned
 BoomerAMG settings (HMIS coarsening, ext+i interpolation, strong threshold 0.5, P_max 4,
-agg_nl 1) are put into the options database only where the user did not set that option, so
-`-pressure_pc_hypre_boomeramg_coarsen_type Falgout` or `-pressure_ksp_type gmres` win. A bad
+agg_nl 1, forward/backward hybrid Gauss-Seidel down/up) are put into the options database
+only where the user did not set that option, so `-pressure_pc_hypre_boomeramg_coarsen_type
+Falgout` or `-pressure_ksp_type gmres` win. The convergence test uses the unpreconditioned
+residual (-ksp_norm_type unpreconditioned), so rtol bounds ||div u||_2 / ||div u*||_2. A bad
 option value raises UsageError; a solve that does not converge raises SolverError (on all
 ranks) naming PETSc's converged reason and the iteration count. Each solve starts from the
 previous pressure.
@@ -59,8 +61,14 @@ TUNED_OPTIONS = {
     "pc_hypre_boomeramg_strong_threshold": "0.5",
     "pc_hypre_boomeramg_P_max": "4",
     "pc_hypre_boomeramg_agg_nl": "1",
+    # forward hybrid Gauss-Seidel down, backward up: a symmetric V-cycle (as CG needs) at half
+    # the fine-level smoothing cost of PETSc's default symmetric-SOR/Jacobi both ways
+    # (96^3, 1 rank: 21 instead of 20 iterations, solve 1.85 s instead of 2.42 s)
+    "pc_hypre_boomeramg_relax_type_down": "SOR/Jacobi",
+    "pc_hypre_boomeramg_relax_type_up": "backward-SOR/Jacobi",
 }
-SOLVER_OPTIONS = {"ksp_type": "cg", "pc_type": "hypre", "pc_hypre_type": "boomeramg"}
+SOLVER_OPTIONS = {"ksp_type": "cg", "ksp_norm_type": "unpreconditioned", "pc_type": "hypre",
+                  "pc_hypre_type": "boomeramg"}
 
 
 def face_names(dim):
@@ -364,6 +372,10 @@ class Projection:
         self._warm_start()
         try:
             ksp.setUp()
+            # KSPSetUp only sets the PC up on the first call; later calls would rebuild the AMG
+            # hierarchy lazily inside KSPSolve (PCApply sees the new matrix values). Do it here
+            # so setup_s and solve_s mean what they say.
+            ksp.getPC().setUp()
             t2 = time.perf_counter()
             ksp.solve(self.b, self.x)
         except PETSc.Error as exc:
