@@ -80,6 +80,9 @@ def run_case(grid, phi, prefix, tuned, dt=1e-3, gravity=9.81, seed=3):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[64, 128])
+    parser.add_argument("--repeat", type=int, default=1,
+                        help="solve each case this many times (fresh Projection, zero initial "
+                             "guess) and report the fastest: filters out other jobs' noise")
     parser.add_argument("--plain", action=argparse.BooleanOptionalAction, default=True,
                         help="also run PETSc/hypre's default BoomerAMG settings")
     args, petsc_args = parser.parse_known_args(argv)
@@ -100,12 +103,13 @@ def main(argv=None):
         if args.plain:
             cases.append(("plain", "plain_", False))
         for name, prefix, tuned in cases:
-            r = run_case(grid, phi, prefix, tuned)
+            runs = [run_case(grid, phi, prefix, tuned) for _ in range(max(1, args.repeat))]
+            r = min(runs, key=lambda x: x["setup_s"] + x["solve_s"])
             rows.append((n, name, r))
             if comm.rank == 0:
                 print(f"# {n}^3 {name}: {r}", file=sys.stderr, flush=True)
     if comm.rank == 0:
-        print(f"ranks: {comm.size}")
+        print(f"ranks: {comm.size}, fastest of {max(1, args.repeat)} run(s)")
         head = ("size", "AMG", "its", "pattern s", "1st assembly s", "assembly s", "setup s", "solve s",
                 "setup+solve s", "CPU s of project()", "assembly/solve", "max|div| h/max|u|")
         print("| " + " | ".join(head) + " |")
