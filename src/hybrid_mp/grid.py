@@ -187,17 +187,37 @@ class Field:
 
     `data` is the ghosted (z, y, x) array, `owned` the view of this rank's points. Kernels write
     owned points; `update_ghosts()` then refreshes inter-rank and periodic ghosts (PETSc) and
-    fills wall ghosts by mirroring: "even" (Neumann), "odd" (zero on the wall) or a tuple of those
-    per axis. Wall-normal faces (on the wall itself) are mirrored about the wall face.
+    fills the ghosts beyond each wall by a rule (`bc`: one rule for every side, a rule per
+    axis, or a (lower, upper) pair per axis):
+    - "even": mirror (Neumann); "odd": negated mirror, and points on the wall itself are zero;
+    - "copy": constant extension of the last point inside (points on the wall are kept).
+    Points on the wall (normal faces) are mirrored about the wall, cells about the wall face.
     """
+
+    RULES = ("even", "odd", "copy")
 
     def __init__(self, grid, layout, name, bc="even"):
         self.grid, self.layout, self.name = grid, layout, name
-        self.bc = (bc,) * 3 if isinstance(bc, str) else tuple(bc) + ("even",) * (3 - len(bc))
+        self.bc = bc
         self.local = layout.da.createLocalVec()
         self.data = self.local.getArray().reshape(layout.array_shape)
         self.data[...] = 0.0
         self.owned = self.data[layout.owned]
+
+    @property
+    def bc(self):
+        return self._bc
+
+    @bc.setter
+    def bc(self, bc):
+        """Normalise to ((lower, upper) per axis) x 3."""
+        axes = (bc,) * 3 if isinstance(bc, str) else tuple(bc) + ("even",) * (3 - len(bc))
+        sides = tuple((a, a) if isinstance(a, str) else tuple(a) for a in axes)
+        for pair in sides:
+            for rule in pair:
+                if rule not in self.RULES:
+                    raise ValueError(f"ghost rule {rule!r}; allowed: {', '.join(self.RULES)}")
+        self._bc = sides
 
     def update_ghosts(self):
         self.layout.da.localToLocal(self.local, self.local)
@@ -210,25 +230,24 @@ class Field:
                 continue
             ax = 2 - d  # numpy axis of physical axis d
             on_face = lay.stagger[d] == 0.0  # points sit on the walls
-            sign = -1.0 if self.bc[d] == "odd" else 1.0
-            lo_ghosts = -lay.ghost_start[d]  # ghost points below the lower wall
-            if lo_ghosts > 0:
-                first = lo_ghosts  # local index of global point 0
-                for k in range(1, lo_ghosts + 1):
-                    src = first + k if on_face else first + k - 1
-                    _copy_plane(self.data, ax, first - k, src, sign)
-                if on_face and self.bc[d] == "odd":
-                    _set_plane(self.data, ax, first, 0.0)
             n_global = lay.global_shape[d]
-            end = lay.ghost_start[d] + lay.ghost_shape[d]
-            hi_ghosts = end - n_global
-            if hi_ghosts > 0:
-                last = n_global - 1 - lay.ghost_start[d]  # local index of the last global point
-                for k in range(1, hi_ghosts + 1):
-                    src = last - k if on_face else last - k + 1
-                    _copy_plane(self.data, ax, last + k, src, sign)
-                if on_face and self.bc[d] == "odd":
-                    _set_plane(self.data, ax, last, 0.0)
+            ghosts = (-lay.ghost_start[d], lay.ghost_start[d] + lay.ghost_shape[d] - n_global)
+            # local index of the boundary point (first / last global point) and the direction
+            # pointing out of the domain
+            edges = (-lay.ghost_start[d], n_global - 1 - lay.ghost_start[d])
+            for side, out in ((0, -1), (1, +1)):
+                if ghosts[side] <= 0:
+                    continue
+                rule, edge = self.bc[d][side], edges[side]
+                for k in range(1, ghosts[side] + 1):
+                    if rule == "copy":
+                        src, sign = edge, 1.0
+                    else:
+                        src = edge - out * k if on_face else edge - out * (k - 1)
+                        sign = -1.0 if rule == "odd" else 1.0
+                    _copy_plane(self.data, ax, edge + out * k, src, sign)
+                if on_face and rule == "odd":
+                    _set_plane(self.data, ax, edge, 0.0)
 
     def to_global(self):
         """A global PETSc Vec holding the owned values (for solvers and reductions)."""
