@@ -2,7 +2,7 @@
 
 Reads nothing; writes `velocity` (MAC). Each step sets the face velocities, ghosts included,
 to the scene's analytic field at the step's midpoint t + dt/2, which makes a back-trace in the
-frozen field second order in time.
+frozen field second order in time. Steps are sized by the field's peak speed (at t = 0).
 """
 
 import math
@@ -20,13 +20,17 @@ class PrescribedFlow(Stage):
 
     def setup(self, state, restart=False):
         state.fields["velocity"] = vel = state.grid.new_velocity()
+        # The registered fields peak at t = 0 (their time dependence is a factor cos(pi t / T)
+        # of size <= 1), so the speed at t = 0 bounds every step's. A step sized by the field
+        # of the last step instead would grow without bound where the factor passes zero.
+        vel.set_from(self.velocity_fn, 0.0)
+        self.peak_speed = vel.max_component()
         if not restart:
             vel.set_from(self.velocity_fn, state.time)
 
     def max_dt(self, state):
-        # The field stored is the last step's (or t = 0's); the advection stage checks the
-        # back-trace against the ghost width, so a field that speeds up cannot go unnoticed.
-        speed = state.velocity.max_component()
+        # The advection stage still checks every back-trace against the ghost width.
+        speed = max(self.peak_speed, state.velocity.max_component())
         return self.cfl * state.grid.h / speed if speed > 0 else math.inf
 
     def step(self, state, dt):
