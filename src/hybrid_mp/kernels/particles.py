@@ -1,0 +1,201 @@
+"""Numba kernels of the particle container: ownership, in-place compaction and merge, MAC sampling.
+
+Coordinates are physical. A rank's owner along axis d comes from a lookup table `tab_d`
+(cell index -> process coordinate along d, built from `grid.ranges`), and the rank from
+`rank_of[pz, py, px]`. The kernels allocate nothing except where noted.
+
+MAC sampling (`sample_mac`, `advect_rk2`): component c lives on a ghosted array `a_c` whose
+local point (i, j, k) sits at org[c] + (i, j, k) h (org[c] = `grid.local_origin(faces[c])`).
+Interpolation is trilinear (bilinear in 2D, where arrays are one layer thick and w = 0). A
+sample whose stencil is not inside the ghosted block is clamped to the block and counted.
+"""
+
+import numpy as np
+
+from hybrid_mp.kernels import jit, numba  # noqa: F401  (jit first: sets the per-rank cache)
+
+inline = numba.njit(inline="always")
+kernel = numba.njit(cache=True, nogil=True, fastmath=False, _nrt=False)
+
+# classify() flags
+KEEP, CLAMPED, REMOVED, NONFINITE = 0, 1, 2, 3
+
+
+@kernel
+def classify(pos, n, dim, origin, length, h, periodic, clamp, tab_x, tab_y, tab_z, rank_of, dest, flags):
+    """Per particle: wrap periodic axes, clamp or flag particles outside walls, owner rank.
+
+    pos (n, 3) is modified in place (wrapping, clamping). dest[p] = owner rank or -1 (removed);
+    flags[p] = KEEP / CLAMPED / REMOVED / NONFINITE. Returns nothing; counts come from flags.
+    """
+    inv_h = 1.0 / h
+    for p in range(n):
+        flag = KEEP
+        c0 = 0
+        c1 = 0
+        c2 = 0
+        for d in range(dim):
+            x = pos[p, d]
+            if not np.isfinite(x):
+                flag = NONFINITE
+                break
+            lo = origin[d]
+            L = length[d]
+            if periodic[d]:
+                r = x - lo
+                if r < 0.0 or r >= L:
+                    r = r - L * np.floor(r / L)
+                    if r >= L or r < 0.0:  # rounding: -1e-17 mod L == L
+                        r = 0.0
+                    x = lo + r
+                    pos[p, d] = x
+            else:
+                hi = lo + L
+                if x < lo or x >= hi:
+                    if clamp:
+                        x = lo if x < lo else np.nextafter(hi, lo)
+                        pos[p, d] = x
+                        flag = CLAMPED
+                    else:
+                        flag = REMOVED
+                        break
+            c = np.int64(np.floor((x - lo) * inv_h))
+            nd = tab_x.shape[0] if d == 0 else (tab_y.shape[0] if d == 1 else tab_z.shape[0])
+            if c < 0:
+                c = 0
+            elif c >= nd:
+                c = nd - 1
+            if d == 0:
+                c0 = tab_x[c]
+            elif d == 1:
+                c1 = tab_y[c]
+            else:
+                c2 = tab_z[c]
+        flags[p] = flag
+        if flag == REMOVED or flag == NONFINITE:
+            dest[p] = -1
+        else:
+            dest[p] = rank_of[c2, c1, c0]
+
+
+@kernel
+def compact_rows(a, n, keep):
+    """Move rows a[p] with keep[p] to the front, in order (in place); returns the new count."""
+    w = 0
+    for p in range(n):
+        if keep[p]:
+            if w != p:
+                for c in range(a.shape[1]):
+                    a[w, c] = a[p, c]
+            w += 1
+    return w
+
+
+@kernel
+def merge_rows(a, m, recv, ins):
+    """Insert rows recv[j] into a[:m] so that recv[j] lands at ins[j] + j (ins non-decreasing).
+
+    a must have room for m + len(recv) rows. Works from the back, so each row moves once.
+    """
+    r = recv.shape[0]
+    i = m - 1
+    for j in range(r - 1, -1, -1):
+        while i >= ins[j]:
+            for c in range(a.shape[1]):
+                a[i + j + 1, c] = a[i, c]
+            i -= 1
+        for c in range(a.shape[1]):
+            a[ins[j] + j, c] = recv[j, c]
+
+
+@kernel
+def gather_rows(a, idx, out):
+    """out[q] = a[idx[q]]."""
+    for q in range(idx.shape[0]):
+        for c in range(a.shape[1]):
+            out[q, c] = a[idx[q], c]
+
+
+@inline
+def _axis(x, o, h, n):
+    """Base index (clamped so the 2-point stencil fits in 0..n-1), fraction, and outside flag."""
+    t = (x - o) / h
+    out = False
+    if not (t >= 0.0):  # also NaN
+        t = 0.0
+        out = True
+    elif t > n - 1.0:
+        t = n - 1.0
+        out = True
+    i = np.int64(t)
+    if i > n - 2:
+        i = n - 2
+    if i < 0:
+        i = 0
+    return i, t - i, out
+
+
+@inline
+def _trilinear(a, org, h, x, y, z):
+    nz, ny, nx = a.shape
+    i, fx, o1 = _axis(x, org[0], h, nx)
+    j, fy, o2 = _axis(y, org[1], h, ny)
+    if nz == 1:
+        c00 = a[0, j, i] + fx * (a[0, j, i + 1] - a[0, j, i])
+        c10 = a[0, j + 1, i] + fx * (a[0, j + 1, i + 1] - a[0, j + 1, i])
+        return c00 + fy * (c10 - c00), o1 or o2
+    k, fz, o3 = _axis(z, org[2], h, nz)
+    c00 = a[k, j, i] + fx * (a[k, j, i + 1] - a[k, j, i])
+    c10 = a[k, j + 1, i] + fx * (a[k, j + 1, i + 1] - a[k, j + 1, i])
+    c01 = a[k + 1, j, i] + fx * (a[k + 1, j, i + 1] - a[k + 1, j, i])
+    c11 = a[k + 1, j + 1, i] + fx * (a[k + 1, j + 1, i + 1] - a[k + 1, j + 1, i])
+    c0 = c00 + fy * (c10 - c00)
+    c1 = c01 + fy * (c11 - c01)
+    return c0 + fz * (c1 - c0), o1 or o2 or o3
+
+
+@inline
+def _velocity(u, v, w, org, h, dim, x, y, z):
+    vx, o1 = _trilinear(u, org[0], h, x, y, z)
+    vy, o2 = _trilinear(v, org[1], h, x, y, z)
+    if dim == 3:
+        vz, o3 = _trilinear(w, org[2], h, x, y, z)
+        return vx, vy, vz, o1 or o2 or o3
+    return vx, vy, 0.0, o1 or o2
+
+
+@kernel
+def sample_mac(u, v, w, org, h, dim, pos, n, out):
+    """out[p] = velocity at pos[p] (p < n); returns the number of samples outside the block."""
+    outside = 0
+    for p in range(n):
+        vx, vy, vz, o = _velocity(u, v, w, org, h, dim, pos[p, 0], pos[p, 1], pos[p, 2])
+        out[p, 0] = vx
+        out[p, 1] = vy
+        out[p, 2] = vz
+        if o:
+            outside += 1
+    return outside
+
+
+@kernel
+def advect_rk2(u, v, w, org, h, dim, pos, n, dt):
+    """Midpoint RK2 in a frozen MAC field, in place: x += dt u(x + dt/2 u(x)).
+
+    Returns the number of particles for which a sample left the ghosted block (clamped).
+    """
+    outside = 0
+    half = 0.5 * dt
+    for p in range(n):
+        x = pos[p, 0]
+        y = pos[p, 1]
+        z = pos[p, 2]
+        vx, vy, vz, o1 = _velocity(u, v, w, org, h, dim, x, y, z)
+        vx, vy, vz, o2 = _velocity(u, v, w, org, h, dim, x + half * vx, y + half * vy, z + half * vz)
+        pos[p, 0] = x + dt * vx
+        pos[p, 1] = y + dt * vy
+        if dim == 3:
+            pos[p, 2] = z + dt * vz
+        if o1 or o2:
+            outside += 1
+    return outside
