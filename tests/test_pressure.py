@@ -362,3 +362,25 @@ def test_warm_start_uses_the_previous_pressure():
         u.update_ghosts()
         its.append(proj.project(u, beta, DT)["iterations"])
     assert its[1] < its[0], its
+
+
+def test_face_coefficients_values():
+    """Planar interface x = 0.3 + h/4 (water left): the crossing face gets the sharp values."""
+    g = _grid(2, 20)
+    h = g.h
+    phi = g.new_field("phi")
+    x0 = 0.3 + 0.25 * h  # cells 5 (centre 0.275) water, 6 (0.325) air; face 6 at x = 0.3
+    phi.data[...] = g.coordinates(g.cells)[0] - x0
+    phi.update_ghosts()
+    i6 = 6 - g.faces[0].ghost_start[0]
+    j = g.faces[0].owned[1]
+    gf = face_coefficients(g, phi, RHO_W, RHO_A, "ghost-fluid")
+    theta = (x0 - 0.275) / h  # water fraction of the centre-to-centre segment: 0.75
+    np.testing.assert_allclose(gf[0][0, j, i6], 1 / (theta * RHO_W + (1 - theta) * RHO_A))
+    np.testing.assert_allclose(gf[0][0, j, i6 - 1], 1 / RHO_W)
+    np.testing.assert_allclose(gf[0][0, j, i6 + 1], 1 / RHO_A)
+    np.testing.assert_allclose(gf[1][g.faces[1].owned][:, :, 5], 1 / RHO_W)  # along the interface
+    hm = face_coefficients(g, phi, RHO_W, RHO_A, "harmonic")
+    np.testing.assert_allclose(hm[0][0, j, i6], 0.5 * (1 / RHO_W + 1 / RHO_A))
+    for b in gf + hm:
+        assert np.all(np.isfinite(b)) and b.min() >= 1 / RHO_W - 1e-15 and b.max() <= 1 / RHO_A
