@@ -104,9 +104,8 @@ def test_inflow_face_keeps_its_velocity():
     assert stats["div_max"] < 1e-9 * u.max_component() / g.h
     rows = g.faces[0].owned[1]  # owned y rows (y ghosts beyond the walls are mirrored)
     np.testing.assert_array_equal(u[0].data[:, rows, first], inflow[:, rows, 0])
-    # ghosts beyond the inflow face: odd about the face value (linear extension)
-    np.testing.assert_allclose(u[0].data[:, :, first - 1] + u[0].data[:, :, first + 1],
-                               2 * u[0].data[:, :, first], atol=1e-12)
+    # ghosts beyond the inflow face: constant extension of the face value ("copy")
+    np.testing.assert_array_equal(u[0].data[:, :, first - 1], u[0].data[:, :, first])
     # what comes in goes out through the open face
     o = g.faces[0].owned
     flux_in = u[0].data[o][:, :, 0].sum()

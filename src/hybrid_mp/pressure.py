@@ -19,6 +19,9 @@ Discretisation (MAC grid, cubic cells of size h)
   "open": Dirichlet p = 0 on the face (half a cell from the centre: A_cc += 2 beta_f); the
       face velocity is updated with the one-sided gradient 2 p_c / h.
   "periodic": must match the grid's periodic flag on that axis.
+  On exit the velocity's ghosts are refreshed by its own rules (MACVelocity made with the same
+  boundary), except that a normal component is never zeroed on an open or inflow face: a side
+  whose rule is "odd" there is refreshed as "copy" (face kept, constant extension beyond).
   Without an open face the problem is singular (constants): a constant null space is attached
   to the matrix, the right-hand side is made compatible (its mean is removed) and the returned
   pressure has zero mean.
@@ -459,44 +462,27 @@ class Projection:
             u[fo] -= dt * bf * grad
 
     def refresh_velocity_ghosts(self, velocity):
-        """Refresh ghosts like MACVelocity.update_ghosts, but keep the normal velocity on open
-        and inflow faces (Field.fill_wall_ghosts would zero it) and extend it linearly (odd
-        about the face value) into the ghosts beyond."""
-        g = self.grid
+        """velocity.update_ghosts(), but never zero the normal velocity on open and inflow
+        faces: where the velocity's own ghost rule for such a side is "odd" (a wall rule, e.g.
+        a MACVelocity made without this boundary), that side uses "copy" (face kept, constant
+        extension beyond, as MACVelocity does for open and prescribed faces) for this refresh."""
         for d, comp in enumerate(velocity.components):
-            kinds = [self.boundary[f"{AXES[d]}_{s}"] for s in ("lower", "upper")]
-            if all(k in WALLS or k == "periodic" for k in kinds):
+            bc = comp.bc
+            rules = [list(pair) for pair in bc]
+            changed = False
+            for s, side in enumerate(("lower", "upper")):
+                if self.boundary[f"{AXES[d]}_{side}"] in ("open", "inflow") and rules[d][s] == "odd":
+                    rules[d][s] = "copy"
+                    changed = True
+            if not changed:
                 comp.update_ghosts()
                 continue
-            lay = comp.layout
-            lay.da.localToLocal(comp.local, comp.local)
-            bc = comp.bc
-            comp.bc = tuple("even" if e == d else bc[e] for e in range(3))
+            comp.bc = tuple(tuple(pair) for pair in rules)
             try:
-                comp.fill_wall_ghosts()
+                comp.update_ghosts()
             finally:
                 comp.bc = bc
-            ax = 2 - d
-            data = comp.data
-            for side, kind in zip(("lower", "upper"), kinds):
-                a = self._boundary_plane(d, side, lay)
-                if a is None:
-                    continue
-                nghost = a if side == "lower" else lay.ghost_shape[d] - 1 - a
-                step = -1 if side == "lower" else 1
-                plane = [slice(None)] * 3
-                plane[ax] = a
-                face = data[tuple(plane)].copy()
-                if kind in WALLS:
-                    face[...] = 0.0
-                    data[tuple(plane)] = 0.0
-                for k in range(1, nghost + 1):
-                    ghost = [slice(None)] * 3
-                    ghost[ax] = a + step * k
-                    # even mirror left data[a + step k] = data[a - step k]; make it odd about face
-                    data[tuple(ghost)] = 2.0 * face - data[tuple(ghost)]
         return velocity
-
 
 _DUMMY = np.zeros((1, 1, 1))
 
