@@ -184,6 +184,7 @@ class Particles:
                 a[: self._n] = self._cols[name][: self._n]
             new[name] = a
         self._cols, self._cap = new, cap
+        self._spare = None  # migrate's second buffers, reallocated at this capacity when needed
 
     def _reserve(self, count):
         if count > self._cap:
@@ -350,10 +351,9 @@ class Particles:
             send = send[np.argsort(dest[send], kind="stable")]
         sendcounts = np.bincount(dest[send], minlength=comm.size).astype(np.int64)
         sendbuf = self._pack(send)
-        if len(send) or counts[REMOVED] or counts[NONFINITE]:
-            self._compact(keep)
         recvbuf = self._exchange(sendbuf, sendcounts)
-        self._merge(recvbuf)
+        if len(send) or len(recvbuf) or counts[REMOVED] or counts[NONFINITE]:
+            self._rebuild(keep, recvbuf)
         local = np.array([counts[CLAMPED], counts[REMOVED] + counts[NONFINITE], counts[NONFINITE],
                           len(send)], dtype=np.int64)
         total = np.empty_like(local)
@@ -399,21 +399,30 @@ class Particles:
             rtype.Free()
         return recvbuf
 
-    def _merge(self, recv):
-        """Insert received records into the id-sorted storage, keeping it sorted."""
-        from hybrid_mp.kernels.particles import merge_rows
+    def _rebuild(self, keep, recv):
+        """Storage := kept rows merged with the received records, sorted by id.
+
+        One pass per column into a second set of buffers (kept between calls, so migration
+        allocates nothing in the steady state; the price is twice the storage), then swapped.
+        """
+        from hybrid_mp.kernels.particles import apply_plan, merge_plan
 
         r = len(recv)
-        if r == 0:
-            return
-        recv = recv[np.argsort(recv["id"], kind="stable")]
-        m = self._n
-        ins = np.searchsorted(self._cols["id"][:m, 0], recv["id"]).astype(np.int64)
-        self._reserve(m + r)
+        recv = recv[np.argsort(recv["id"], kind="stable")] if r else recv
+        recv_ids = np.ascontiguousarray(recv["id"])
+        plan = np.empty(self._n + r, dtype=np.int64)
+        count = merge_plan(self._cols["id"][:, 0], self._n, np.ascontiguousarray(keep), recv_ids, plan)
+        spare = getattr(self, "_spare", None)
+        need = max(count, 16)
+        if spare is None or len(spare["id"]) < need or len(spare["id"]) != self._cap:
+            cap = max(self._cap, need + need // 2 if need > self._cap else self._cap)
+            spare = {name: np.empty((cap, w), dtype=dt) for name, w, dt in self._columns()}
         for name, w, dt in self._columns():
             src = np.ascontiguousarray(recv[name], dtype=dt).reshape(r, w)
-            merge_rows(self._cols[name], m, src, ins)
-        self._n = m + r
+            apply_plan(self._cols[name], src, plan, count, spare[name])
+        self._spare, self._cols = self._cols, spare
+        self._cap = len(spare["id"])
+        self._n = int(count)
 
     # -- ghosts ------------------------------------------------------------------------------
     def ghosts(self, width):

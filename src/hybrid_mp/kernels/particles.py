@@ -91,31 +91,6 @@ def compact_rows(a, n, keep):
     return w
 
 
-@kernel
-def merge_rows(a, m, recv, ins):
-    """Insert rows recv[j] into a[:m] so that recv[j] lands at ins[j] + j (ins non-decreasing).
-
-    a must have room for m + len(recv) rows. Works from the back, so each row moves once.
-    """
-    r = recv.shape[0]
-    i = m - 1
-    for j in range(r - 1, -1, -1):
-        while i >= ins[j]:
-            for c in range(a.shape[1]):
-                a[i + j + 1, c] = a[i, c]
-            i -= 1
-        for c in range(a.shape[1]):
-            a[ins[j] + j, c] = recv[j, c]
-
-
-@kernel
-def gather_rows(a, idx, out):
-    """out[q] = a[idx[q]]."""
-    for q in range(idx.shape[0]):
-        for c in range(a.shape[1]):
-            out[q, c] = a[idx[q], c]
-
-
 @inline
 def _axis(x, o, h, n):
     """Base index (clamped so the 2-point stencil fits in 0..n-1), fraction, and outside flag."""
@@ -199,3 +174,43 @@ def advect_rk2(u, v, w, org, h, dim, pos, n, dt):
         if o1 or o2:
             outside += 1
     return outside
+
+
+@kernel
+def merge_plan(ids, n, keep, recv_ids, plan):
+    """The sorted merge of the kept rows of ids[:n] and of recv_ids (both sorted by id).
+
+    plan[k] = source of output row k: a kept row index p >= 0, or -(j + 1) for received row j.
+    Returns the output count.
+    """
+    r = recv_ids.shape[0]
+    p = 0
+    j = 0
+    k = 0
+    while True:
+        while p < n and not keep[p]:
+            p += 1
+        if p < n and (j >= r or ids[p] < recv_ids[j]):
+            plan[k] = p
+            p += 1
+        elif j < r:
+            plan[k] = -(j + 1)
+            j += 1
+        else:
+            break
+        k += 1
+    return k
+
+
+@kernel
+def apply_plan(a, recv, plan, count, out):
+    """out[k] = a[plan[k]] or recv[-plan[k] - 1] for k < count (out must not alias a)."""
+    w = a.shape[1]
+    for k in range(count):
+        s = plan[k]
+        if s >= 0:
+            for c in range(w):
+                out[k, c] = a[s, c]
+        else:
+            for c in range(w):
+                out[k, c] = recv[-s - 1, c]
