@@ -14,7 +14,8 @@ from dataclasses import dataclass
 
 from hybrid_mp.errors import UsageError
 
-BOUNDARY_KINDS = ("free-slip", "no-slip", "periodic")
+BOUNDARY_KINDS = ("free-slip", "no-slip", "periodic", "open")
+FLOW_MODELS = ("prescribed", "navier-stokes")
 FACES = ("x_lower", "x_upper", "y_lower", "y_upper", "z_lower", "z_upper")
 
 
@@ -121,6 +122,43 @@ def base_schema():
                                 low=4, high=8192),
         },
         "boundary": boundary,
+        "flow": {
+            "model": Param("prescribed", "str", "prescribed velocity (velocity.field) or the "
+                           "two-phase Navier-Stokes solver", choices=FLOW_MODELS),
+        },
+        "fluid": {
+            "rho_water": Param(1000.0, "float", "density of water (phi <= 0)", low=0.0,
+                               low_open=True),
+            "rho_air": Param(1.0, "float", "density of air (phi > 0)", low=0.0, low_open=True),
+            "mu_water": Param(1e-3, "float", "dynamic viscosity of water", low=0.0),
+            "mu_air": Param(1.8e-5, "float", "dynamic viscosity of air", low=0.0),
+            "sigma": Param(0.0, "float", "surface tension coefficient", low=0.0),
+            "gravity": Param([0.0, -9.81, 0.0], "floats", "gravitational acceleration",
+                             lengths=(2, 3)),
+        },
+        "pressure": {
+            "rtol": Param(1e-8, "float", "relative tolerance of the pressure solve",
+                          low=0.0, high=0.1, low_open=True),
+            "density": Param("ghost-fluid", "str", "face density across the interface",
+                             choices=("ghost-fluid", "harmonic")),
+        },
+        "inflow": {
+            "face": Param("none", "str", "face with an inflow patch (none: no inflow)",
+                          choices=("none",) + FACES),
+            "center": Param([], "floats", "centre of the patch (its coordinate along the "
+                            "face normal is ignored)", lengths=(0, 2, 3)),
+            "radius": Param(0.1, "float", "radius of the round patch", low=0.0,
+                            low_open=True),
+            "speed": Param(1.0, "float", "speed of the water entering through the patch",
+                           low=0.0),
+            "t_start": Param(0.0, "float", "inflow starts at this time", low=0.0),
+            "t_stop": Param(1e30, "float", "inflow stops at this time", low=0.0),
+        },
+        "diagnostics": {
+            "bubble": Param(False, "bool", "benchmark figures of the air bubble: centroid, "
+                            "rise velocity, circularity"),
+            "front": Param(False, "bool", "dam-break front: the largest x of water on the floor"),
+        },
         "initial": {
             "shape": Param("sphere", "str", "initial level set (registry name)",
                            choices=tuple(INITIAL_CONDITIONS)),
@@ -215,6 +253,21 @@ def _check_consistency(cfg):
         if (lo == "periodic") != (hi == "periodic"):
             raise UsageError(f"boundary.{axis}_lower = '{lo}' and boundary.{axis}_upper = '{hi}': "
                              "periodic must be set on both faces of an axis")
+    inflow = cfg["inflow"]
+    if inflow["face"] != "none":
+        face = inflow["face"]
+        if "xyz".index(face[0]) >= dim:
+            raise UsageError(f"inflow.face = '{face}' is not a face of a {dim}D box")
+        if cfg["boundary"][face] == "periodic":
+            raise UsageError(f"inflow.face = '{face}' but boundary.{face} is periodic")
+        if len(inflow["center"]) != dim:
+            raise UsageError(f"inflow.center needs {dim} entries (it has {len(inflow['center'])})")
+        if cfg["flow"]["model"] != "navier-stokes":
+            raise UsageError("inflow needs flow.model = 'navier-stokes'")
+    gravity = cfg["fluid"]["gravity"]
+    if len(gravity) < dim or any(gravity[dim:]):
+        raise UsageError(f"fluid.gravity = {_show(gravity)}: expected {dim} entries in {dim}D")
+    cfg["fluid"]["gravity"] = gravity[:dim]
     if cfg["output"]["interval"] > cfg["time"]["t_end"]:
         raise UsageError(f"output.interval = {cfg['output']['interval']:g} exceeds "
                          f"time.t_end = {cfg['time']['t_end']:g}")

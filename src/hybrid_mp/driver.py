@@ -123,11 +123,21 @@ def make_grid(config):
 
 
 def make_stages(config):
-    """The stage pipeline. Kinematic scenes: prescribed flow, then the level set."""
-    from hybrid_mp.flow import PrescribedFlow
+    """The stage pipeline.
+
+    Kinematic scenes: the prescribed velocity at the step's midpoint, then the level set.
+    Navier-Stokes: the level set advected by u^n, then the flow (self-advection, forces,
+    projection with the density of the new phi).
+    """
     from hybrid_mp.levelset import LevelSet
 
-    return [PrescribedFlow(config), LevelSet(config)]
+    if config["flow"]["model"] == "prescribed":
+        from hybrid_mp.flow import PrescribedFlow
+
+        return [PrescribedFlow(config), LevelSet(config)]
+    from hybrid_mp.navier_stokes import TwoPhaseFlow
+
+    return [LevelSet(config), TwoPhaseFlow(config)]
 
 
 def build(config, outdir, restart=None, quiet=False, max_steps=None):
@@ -165,5 +175,7 @@ def build(config, outdir, restart=None, quiet=False, max_steps=None):
         sch.DiagnosticsLog(os.path.join(outdir, "diagnostics.csv"), grid.comm),
         sch.Progress(grid.comm, t_end, out["progress_seconds"], quiet),
     ]
-    sim = Simulation(state, stages, schedules, t_end, max_steps)
+    from hybrid_mp.probes import make_probes
+
+    sim = Simulation(state, stages, schedules, t_end, max_steps, probes=make_probes(config))
     return sim, f"open it with: paraview {os.path.join(outdir, name + '.xdmf')}"

@@ -173,8 +173,8 @@ class Grid:
     def new_field(self, name, layout=None, bc="even"):
         return Field(self, layout or self.cells, name, bc)
 
-    def new_velocity(self, name="velocity", wall="free-slip"):
-        return MACVelocity(self, name, wall)
+    def new_velocity(self, name="velocity", boundary=None, prescribed=()):
+        return MACVelocity(self, name, boundary, prescribed)
 
     def describe(self):
         n = " x ".join(str(v) for v in self.n[: self.dim])
@@ -277,16 +277,29 @@ def _set_plane(a, axis, index, value):
 class MACVelocity:
     """Staggered velocity: `components[d]` is a Field on `grid.faces[d]`.
 
-    `wall` sets the ghost rule of tangential components at walls: "free-slip" mirrors them
-    (even), "no-slip" negates them (odd). Normal components are odd about the wall face.
+    `boundary` maps faces ("x_lower", ...) to their kind and sets the ghost rules: the normal
+    component is odd about a wall face (zero on it) and copied beyond open faces and faces in
+    `prescribed` (inflow patches, whose face values a stage sets); tangential components are
+    odd at no-slip walls (zero on the wall) and even elsewhere.
     """
 
-    def __init__(self, grid, name="velocity", wall="free-slip"):
+    def __init__(self, grid, name="velocity", boundary=None, prescribed=()):
         self.grid, self.name = grid, name
-        tangential = "odd" if wall == "no-slip" else "even"
+        boundary = boundary or {}
         self.components = []
         for d in range(grid.dim):
-            bc = tuple("odd" if e == d else tangential for e in range(grid.dim))
+            bc = []
+            for e in range(grid.dim):
+                sides = []
+                for side in ("lower", "upper"):
+                    face = f"{AXES[e]}_{side}"
+                    kind = boundary.get(face, "free-slip")
+                    if e == d:
+                        wall = kind in ("free-slip", "no-slip") and face not in prescribed
+                        sides.append("odd" if wall else "copy")
+                    else:
+                        sides.append("odd" if kind == "no-slip" else "even")
+                bc.append(tuple(sides))
             self.components.append(Field(grid, grid.faces[d], f"{name}_{AXES[d]}", bc))
 
     def __getitem__(self, d):

@@ -1,7 +1,9 @@
 """The grid level set: phi advected by the velocity and kept a signed distance.
 
 Reads `velocity`; writes `phi` (cell-centred, phi <= 0 water). Each step advects phi with the
-configured scheme and, every `levelset.reinit_every` steps, reinitialises it by fast sweeping.
+configured scheme, adds the water of an inflow patch (a short cylinder of water inside the
+patch while the inflow runs) and, every `levelset.reinit_every` steps, reinitialises phi by
+fast sweeping.
 Reports the volume (area in 2D) of phi <= 0 relative to the initial one.
 """
 
@@ -13,13 +15,15 @@ from hybrid_mp.reinit import Reinitializer
 from hybrid_mp.simulation import Stage
 
 
+def heaviside_water(phi, h):
+    """The smeared water indicator H(-phi) of half-width 1.5 h: 1 in water, 0 in air."""
+    p = np.clip(phi / (1.5 * h), -1.0, 1.0)
+    return 0.5 * (1.0 - p - np.sin(np.pi * p) / np.pi)
+
+
 def water_volume(phi):
-    """Volume of phi <= 0 with the smeared Heaviside of width 1.5 h (sub-cell accurate)."""
-    h = phi.grid.h
-    eps = 1.5 * h
-    p = np.clip(phi.owned / eps, -1.0, 1.0)
-    water = 0.5 * (1.0 - p - np.sin(np.pi * p) / np.pi)
-    return phi.sum(water) * phi.grid.cell_volume
+    """Volume of phi <= 0 from the smeared Heaviside (sub-cell accurate)."""
+    return phi.sum(heaviside_water(phi.owned, phi.grid.h)) * phi.grid.cell_volume
 
 
 class LevelSet(Stage):
@@ -49,6 +53,7 @@ class LevelSet(Stage):
     def step(self, state, dt):
         phi = state.fields["phi"]
         self.advector.advect_scalar(phi, state.velocity, dt)
+        self._add_inflow_water(state, state.time + dt)
         reinit = self.reinit_every and (state.step + 1) % self.reinit_every == 0
         if reinit:
             # Advected phi is near a distance; rescaling its interface cells every step
@@ -56,6 +61,18 @@ class LevelSet(Stage):
             self.reinit.reinitialize(phi, keep_interface=True)
         self._figures = self._measure(state)
         self._figures["reinit"] = int(bool(reinit))
+
+    def _add_inflow_water(self, state, t):
+        inflow = self.config["inflow"]
+        if inflow["face"] == "none" or not inflow["t_start"] <= t <= inflow["t_stop"]:
+            return
+        g, phi = state.grid, state.fields["phi"]
+        d = "xyz".index(inflow["face"][0])
+        X = g.coordinates(g.cells)
+        wall = g.origin[d] + (0.0 if inflow["face"].endswith("lower") else g.size[d])
+        depth = np.abs(X[d] - wall) - 2.0 * g.h
+        r = np.sqrt(sum((X[e] - inflow["center"][e]) ** 2 for e in range(g.dim) if e != d))
+        np.minimum(phi.data, np.maximum(r - inflow["radius"], depth), out=phi.data)
 
     def _measure(self, state):
         vol = water_volume(state.fields["phi"])

@@ -156,10 +156,12 @@ def face_coefficients(grid, phi, rho_water, rho_air, method="ghost-fluid"):
 class Projection:
     """Variable-density pressure projection on `grid` with the given `boundary` dict."""
 
-    def __init__(self, grid, boundary=None, prefix="pressure_", rtol=1e-8, tuned=True):
+    def __init__(self, grid, boundary=None, prefix="pressure_", rtol=1e-8, tuned=True,
+                 inflow=None):
         PETSc = petsc()
         self.grid, self.prefix, self.rtol = grid, prefix, float(rtol)
         self.boundary = self._check_boundary(grid, boundary or {})
+        self.inflow = self._check_inflow(grid, inflow or {})
         self.closed = "open" not in self.boundary.values()
         self.star = star = grid.star_cells()
         self.pressure = grid.new_field("pressure")
@@ -196,6 +198,43 @@ class Projection:
             raise UsageError(self._option_error(exc)) from None
 
     # -- setup --------------------------------------------------------------------------------
+    @staticmethod
+    def _check_inflow(grid, inflow):
+        """Inflow patches: {face: boolean mask over the owned plane of that face's points}.
+
+        A patch's faces keep the velocity a stage prescribes there (Neumann for p), on a wall
+        face or inside an open face; on an open face they get zero conductance (beta = 0).
+        """
+        out = {}
+        for face, mask in inflow.items():
+            d = AXES.index(face[0])
+            shape = list(grid.faces[d].own_shape[::-1])
+            shape[2 - d] = 1
+            out[face] = np.broadcast_to(np.asarray(mask, dtype=bool), tuple(shape))
+        return out
+
+    def _plane_index(self, d, face):
+        idx = list(self.grid.faces[d].owned)
+        idx[2 - d] = self.boundary_plane(d, face.split("_")[1])
+        return tuple(idx)
+
+    def _patched(self, beta):
+        """beta with zero conductance on the inflow patches of open faces."""
+        if not any(self.boundary[face] == "open" for face in self.inflow):
+            return beta
+        beta = [np.array(b, dtype=float) for b in beta]
+        for face, mask in self.inflow.items():
+            d = AXES.index(face[0])
+            if self.boundary[face] == "open" and self.boundary_plane(d, face.split("_")[1]) is not None:
+                plane = beta[d][self._plane_index(d, face)]
+                plane[mask] = 0.0
+        return beta
+
+    def boundary_plane(self, d, side):
+        """Local index of the boundary face plane (side "lower"/"upper") of component d's
+        faces, or None if this rank does not hold it."""
+        return self._boundary_plane(d, side, self.grid.faces[d])
+
     @staticmethod
     def _check_boundary(grid, boundary):
         names = face_names(grid.dim)
@@ -346,12 +385,20 @@ class Projection:
         for d in range(self.grid.dim):
             lay = self.grid.faces[d]
             for side in ("lower", "upper"):
-                if self.boundary[f"{AXES[d]}_{side}"] in WALLS:
+                face = f"{AXES[d]}_{side}"
+                if self.boundary[face] in WALLS:
                     a = self._boundary_plane(d, side, lay)
                     if a is not None:
                         idx = [slice(None)] * 3
                         idx[2 - d] = a
-                        velocity[d].data[tuple(idx)] = 0.0
+                        plane = velocity[d].data[tuple(idx)]
+                        if face in self.inflow:  # keep the patch's prescribed velocity
+                            keep = np.zeros(plane.shape, dtype=bool)
+                            keep[tuple(o for j, o in enumerate(lay.owned) if j != 2 - d)] = \
+                                self.inflow[face].squeeze(axis=2 - d)
+                            plane[~keep] = 0.0
+                        else:
+                            plane[...] = 0.0
 
     def project(self, velocity, beta, dt):
         """Make `velocity` discretely divergence-free in place; return the solve's stats."""
@@ -362,6 +409,7 @@ class Projection:
         h = g.h
         comm = g.comm
         t0 = time.perf_counter()
+        beta = self._patched(beta)
         self.assemble(beta)
         t1 = time.perf_counter()
 

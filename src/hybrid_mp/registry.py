@@ -84,6 +84,35 @@ def zalesak_disk(X, Y, Z, center, radius, slot_width, slot_length):
     return np.maximum(disc, -slot)
 
 
+@_register(INITIAL_CONDITIONS, "bubble", "a ball of air (a disc in 2D) in water filling the box",
+           center=_point("centre of the bubble", (0.5, 0.5)),
+           radius=_length("radius of the bubble", 0.25))
+def bubble(X, Y, Z, center, radius):
+    return -sphere(X, Y, Z, center, radius)
+
+
+@_register(INITIAL_CONDITIONS, "box", "water in an axis-aligned box (a dam-break column)",
+           lower=_point("lower corner of the water", (0.0, 0.0)),
+           upper=_point("upper corner of the water", (0.5, 1.0)))
+def box(X, Y, Z, lower, upper):
+    lo, hi = np.array(lower + [0.0] * (3 - len(lower))), np.array(upper + [0.0] * (3 - len(upper)))
+    c, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    if len(lower) == 2:
+        half[2] = np.inf
+    return _box_sdf(X - c[0], Y - c[1], Z - c[2], half)
+
+
+@_register(INITIAL_CONDITIONS, "pool", "water below the height `depth` (along y)",
+           depth=_length("height of the water surface", 0.5))
+def pool(X, Y, Z, depth):
+    return Y - depth + 0.0 * (X + Z)
+
+
+@_register(INITIAL_CONDITIONS, "empty", "no water at all (air everywhere)")
+def empty(X, Y, Z):
+    return 1e3 + 0.0 * (X + Y + Z)
+
+
 # -- prescribed velocity fields -------------------------------------------------------------
 def _reversal(t, period):
     """The time factor cos(pi t / T) of the time-reversed tests; 1 when period is 0."""

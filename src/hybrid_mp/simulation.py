@@ -80,8 +80,9 @@ class Schedule:
 
 
 class Simulation:
-    def __init__(self, state, stages, schedules, t_end, max_steps=None):
+    def __init__(self, state, stages, schedules, t_end, max_steps=None, probes=()):
         self.state, self.stages, self.schedules = state, stages, schedules
+        self.probes = list(probes)
         self.t_end, self.max_steps = t_end, max_steps
         self.dt = 0.0
         self.stage_seconds = {s.name: 0.0 for s in stages}
@@ -137,6 +138,9 @@ class Simulation:
             row[f"{stage.name}.wall"] = self.stage_seconds[stage.name]
             for k, v in stage.figures().items():
                 row[f"{stage.name}.{k}"] = v
+        for probe in self.probes:
+            for k, v in probe.figures(self.state).items():
+                row[f"{probe.name}.{k}"] = v
         return row
 
     def cell_outputs(self):

@@ -11,6 +11,9 @@ import sys
 
 from hybrid_mp.errors import UsageError
 
+# hypre is built with OpenMP: one thread per rank, or ranks that fill the cores slow down ~2x.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
 _DEBIAN_PETSC = "/usr/lib/petscdir/petsc3*/x86_64-linux-gnu-real/lib/python3/dist-packages"
 
 

@@ -1,0 +1,243 @@
+"""Two-phase incompressible Navier-Stokes on the MAC grid (the seed's section 3.1).
+
+Reads `phi` (already advanced to the new time by the level-set stage); writes `velocity` and
+`pressure`. One step of Chorin's splitting:
+
+1. advect the velocity by itself (BFECC or the configured scheme);
+2. gravity, u += dt g on every face that is not a wall;
+3. viscosity, explicit, the full stress div(mu (grad u + grad u^T)) / rho with mu and rho
+   blended by the smeared Heaviside of phi (then mu/rho never exceeds the larger phase's
+   kinematic viscosity, which sets the stable step);
+4. surface tension as a continuum force sigma kappa grad H on the faces, kappa from phi;
+5. inflow: the patch's faces get the prescribed velocity;
+6. the variable-density projection (pressure.Projection, hypre BoomerAMG), with the face
+   coefficients 1/rho from phi (ghost fluid or harmonic).
+
+Steps are limited by the advective CFL number, the explicit viscous limit, the capillary limit
+sqrt((rho_w + rho_a) h^3 / (4 pi sigma)) and gravity (a body at rest falls cfl cells).
+"""
+
+import math
+
+import numpy as np
+
+from hybrid_mp.advection import Advector
+from hybrid_mp.config import FACES
+from hybrid_mp.grid import AXES
+from hybrid_mp.kernels.stress import add_viscous_stress
+from hybrid_mp.levelset import heaviside_water
+from hybrid_mp.pressure import Projection, face_coefficients
+from hybrid_mp.simulation import Stage
+
+
+def curvature(phi, h):
+    """kappa = div(grad phi / |grad phi|) at cells (central differences), on the ghosted block
+    less its outer layer (zero there); positive where the water is convex (a droplet)."""
+    a = phi.data
+    dim3 = a.shape[0] > 1
+    k = np.zeros_like(a)
+    c = (slice(1, -1) if dim3 else slice(None), slice(1, -1), slice(1, -1))
+
+    def sh(dz, dy, dx):
+        return a[(slice(1 + dz, a.shape[0] - 1 + dz) if dim3 else slice(None),
+                  slice(1 + dy, a.shape[1] - 1 + dy), slice(1 + dx, a.shape[2] - 1 + dx))]
+
+    p = a[c]
+    px = (sh(0, 0, 1) - sh(0, 0, -1)) / (2 * h)
+    py = (sh(0, 1, 0) - sh(0, -1, 0)) / (2 * h)
+    pxx = (sh(0, 0, 1) - 2 * p + sh(0, 0, -1)) / h**2
+    pyy = (sh(0, 1, 0) - 2 * p + sh(0, -1, 0)) / h**2
+    pxy = (sh(0, 1, 1) - sh(0, 1, -1) - sh(0, -1, 1) + sh(0, -1, -1)) / (4 * h**2)
+    if dim3:
+        pz = (sh(1, 0, 0) - sh(-1, 0, 0)) / (2 * h)
+        pzz = (sh(1, 0, 0) - 2 * p + sh(-1, 0, 0)) / h**2
+        pxz = (sh(1, 0, 1) - sh(1, 0, -1) - sh(-1, 0, 1) + sh(-1, 0, -1)) / (4 * h**2)
+        pyz = (sh(1, 1, 0) - sh(1, -1, 0) - sh(-1, 1, 0) + sh(-1, -1, 0)) / (4 * h**2)
+        num = (pxx * (py**2 + pz**2) + pyy * (px**2 + pz**2) + pzz * (px**2 + py**2)
+               - 2 * (px * py * pxy + px * pz * pxz + py * pz * pyz))
+        g2 = px**2 + py**2 + pz**2
+    else:
+        num = pxx * py**2 - 2 * px * py * pxy + pyy * px**2
+        g2 = px**2 + py**2
+    kappa = num / np.maximum(g2, 1e-12) ** 1.5
+    # A level set resolves no curvature radius below a cell: clamp what the stencil sees.
+    k[c] = np.clip(kappa, -1.0 / h, 1.0 / h)
+    return k
+
+
+class TwoPhaseFlow(Stage):
+    name = "flow"
+
+    def __init__(self, config):
+        self.config = config
+        f = config["fluid"]
+        self.rho_w, self.rho_a = f["rho_water"], f["rho_air"]
+        self.mu_w, self.mu_a = f["mu_water"], f["mu_air"]
+        self.sigma, self.gravity = f["sigma"], list(f["gravity"])
+        self.cfl = config["time"]["cfl"]
+        self.density = config["pressure"]["density"]
+        self.inflow = config["inflow"] if config["inflow"]["face"] != "none" else None
+        self._figures = {}
+
+    # -- set-up ---------------------------------------------------------------------------------
+    def setup(self, state, restart=False):
+        g = state.grid
+        self.boundary = {face: self.config["boundary"][face] for face in FACES[: 2 * g.dim]}
+        prescribed = (self.inflow["face"],) if self.inflow else ()
+        state.fields["velocity"] = g.new_velocity(boundary=self.boundary, prescribed=prescribed)
+        self.projection = Projection(g, self.boundary, prefix="pressure_",
+                                     rtol=self.config["pressure"]["rtol"],
+                                     inflow=self._inflow_patch(g))
+        state.fields["pressure"] = self.projection.pressure
+        self.advector = Advector(g, self.config["advection"]["scheme"],
+                                 self.config["advection"]["limiter"])
+        self._rest = {d: self._interior_faces(g, d) for d in range(g.dim)}
+        self._figures = {k: math.nan for k in ("iterations", "residual", "div_max", "setup_s",
+                                               "solve_s", "kinetic_energy")}
+        self._figures["dt_limit"] = ""
+
+    def _inflow_patch(self, g):
+        """{face: boolean mask over the face's owned plane of face points} of the inflow patch."""
+        if not self.inflow:
+            return {}
+        face = self.inflow["face"]
+        d = AXES.index(face[0])
+        X = g.coordinates(g.faces[d], ghosted=False)
+        r2 = sum((X[e] - self.inflow["center"][e]) ** 2 for e in range(g.dim) if e != d)
+        shape = list(g.faces[d].own_shape[::-1])
+        shape[2 - d] = 1
+        return {face: np.ascontiguousarray(np.broadcast_to(r2 <= self.inflow["radius"] ** 2,
+                                                           shape))}
+
+    @staticmethod
+    def _interior_faces(g, d):
+        """Local index bounds (i0, i1, j0, j1, k0, k1) of the owned faces of component d that
+        are not on a wall (boundary faces of a non-periodic axis d are left to the BCs)."""
+        lay = g.faces[d]
+        bounds = []
+        for e in range(3):
+            o = lay.own_start[e] - lay.ghost_start[e]
+            lo, hi = o, o + lay.own_shape[e]
+            if e == d and not g.periodic[d]:
+                lo = max(lo, -lay.ghost_start[e] + 1)  # skip global face 0
+                hi = min(hi, lay.global_shape[e] - 1 - lay.ghost_start[e])  # and face n
+            bounds += [lo, max(lo, hi)]
+        return tuple(bounds)
+
+    # -- time step ----------------------------------------------------------------------------
+    def max_dt(self, state):
+        g = state.grid
+        h = g.h
+        limits = {}
+        speed = state.velocity.max_component()
+        limits["advective"] = self.cfl * h / speed if speed > 0 else math.inf
+        nu = max(self.mu_w / self.rho_w, self.mu_a / self.rho_a)
+        limits["viscous"] = h * h / (2 * (g.dim + 1) * nu) if nu > 0 else math.inf
+        limits["capillary"] = (math.sqrt((self.rho_w + self.rho_a) * h**3 / (4 * math.pi * self.sigma))
+                               if self.sigma > 0 else math.inf)
+        gmag = math.sqrt(sum(x * x for x in self.gravity))
+        limits["gravity"] = math.sqrt(2 * self.cfl * h / gmag) if gmag > 0 else math.inf
+        if self.inflow:
+            limits["inflow"] = self.cfl * h / self.inflow["speed"] if self.inflow["speed"] else math.inf
+        self.limit = min(limits, key=limits.get)
+        return limits[self.limit]
+
+    def step(self, state, dt):
+        g = state.grid
+        vel, phi = state.velocity, state.fields["phi"]
+        self.advector.advect_velocity(vel, dt)
+        hw = heaviside_water(phi.data, g.h)
+        self._add_gravity(g, vel, dt)
+        self._add_viscosity(g, vel, hw, dt)
+        beta = face_coefficients(g, phi, self.rho_w, self.rho_a, self.density)
+        self._add_surface_tension(g, vel, phi, hw, beta, dt)
+        self._set_inflow(g, vel, state.time + dt)
+        stats = self.projection.project(vel, beta, dt)
+        self._figures = {k: stats[k] for k in ("iterations", "residual", "div_max", "setup_s",
+                                               "solve_s")}
+        self._figures["kinetic_energy"] = self._kinetic_energy(g, vel, hw)
+        self._figures["dt_limit"] = self.limit
+
+    def _add_gravity(self, g, vel, dt):
+        for d in range(g.dim):
+            if self.gravity[d]:
+                i0, i1, j0, j1, k0, k1 = self._rest[d]
+                vel[d].data[k0:k1, j0:j1, i0:i1] += dt * self.gravity[d]
+        vel.update_ghosts()
+
+    def _add_viscosity(self, g, vel, hw, dt):
+        if self.mu_w == 0 and self.mu_a == 0:
+            return
+        mu = self.mu_a + (self.mu_w - self.mu_a) * hw
+        u, v, w = vel.arrays()
+        new = [c.data.copy() for c in vel.components]
+        for d in range(g.dim):
+            inv_rho = 1.0 / self._face_blend(g, d, hw, self.rho_w, self.rho_a)
+            add_viscous_stress(d, u, v, w, mu, inv_rho, new[d], *self._rest[d], g.dim,
+                               dt / g.h**2)
+        for c, a in zip(vel.components, new):
+            c.data[...] = a
+        vel.update_ghosts()
+
+    @staticmethod
+    def _face_blend(g, d, hw, water, air):
+        """water/air property blended by the mean Heaviside of the two cells beside each face,
+        on the face array's index space (faces at the edge of the block reuse their cell)."""
+        ax = 2 - d
+        lay = g.faces[d]
+        pad = [(0, 0)] * 3
+        pad[ax] = (1, 1)
+        hp = np.pad(hw, pad, mode="edge")
+        n = lay.ghost_shape[d]
+        lo, hi = [slice(None)] * 3, [slice(None)] * 3
+        lo[ax], hi[ax] = slice(0, n), slice(1, n + 1)
+        hf = 0.5 * (hp[tuple(lo)] + hp[tuple(hi)])
+        return air + (water - air) * hf
+
+    def _add_surface_tension(self, g, vel, phi, hw, beta, dt):
+        if self.sigma == 0:
+            return
+        kappa = curvature(phi, g.h)
+        for d in range(g.dim):
+            i0, i1, j0, j1, k0, k1 = self._rest[d]
+            ax = 2 - d
+            box = (slice(k0, k1), slice(j0, j1), slice(i0, i1))
+            below = list(box)
+            below[ax] = slice(box[ax].start - 1, box[ax].stop - 1)
+            below = tuple(below)
+            kf = 0.5 * (kappa[box] + kappa[below])
+            force = self.sigma * kf * (hw[box] - hw[below]) / g.h
+            vel[d].data[box] += dt * beta[d][box] * force
+        vel.update_ghosts()
+
+    def _set_inflow(self, g, vel, t):
+        if not self.inflow:
+            return
+        face = self.inflow["face"]
+        d = AXES.index(face[0])
+        on = self.inflow["t_start"] <= t <= self.inflow["t_stop"]
+        speed = self.inflow["speed"] if on else 0.0
+        sign = 1.0 if face.endswith("lower") else -1.0  # into the domain
+        plane = self.projection.boundary_plane(d, face.split("_")[1])
+        if plane is not None:
+            idx = list(g.faces[d].owned)
+            idx[2 - d] = plane
+            sub = vel[d].data[tuple(idx)]
+            mask = self.projection.inflow[face].reshape(sub.shape)
+            sub[mask] = sign * speed
+        vel.update_ghosts()
+
+    def _kinetic_energy(self, g, vel, hw):
+        uc = vel.cell_centered()
+        rho = self.rho_a + (self.rho_w - self.rho_a) * hw[g.cells.owned]
+        return g.comm.allreduce(float(0.5 * np.sum(rho * np.sum(uc * uc, axis=-1)))) * g.cell_volume
+
+    def figures(self):
+        return dict(self._figures)
+
+    def cell_outputs(self, state):
+        g = state.grid
+        hw = heaviside_water(state.fields["phi"].data, g.h)[g.cells.owned]
+        return {"velocity": state.velocity.cell_centered(),
+                "pressure": self.projection.pressure.owned,
+                "density": self.rho_a + (self.rho_w - self.rho_a) * hw}
