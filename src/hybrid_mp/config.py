@@ -120,6 +120,9 @@ def base_schema():
         "grid": {
             "resolution": Param(64, "int", "cells along the domain's largest side (cubic cells)",
                                 low=4, high=8192),
+            "levels": Param(0, "int", "refinement levels of the level-set mask (leaf cell = "
+                            "cell / 2^levels); only 0, the uniform grid, is implemented",
+                            low=0, high=0),
         },
         "boundary": boundary,
         "flow": {
@@ -177,6 +180,21 @@ def base_schema():
             "limiter": Param(True, "bool", "revert to first order where new extrema would appear"),
         },
         "levelset": {
+            "method": Param("particle", "str", "particle level set (Enright et al. 2002) or the "
+                            "plain grid level set", choices=("particle", "plain")),
+            "markers_per_cell": Param(0, "int", "particle level set: markers per band cell "
+                                      "(0: 16 in 2D, 64 in 3D)", low=0, high=1024),
+            "reseed_every": Param(20, "int", "particle level set: reseed markers every N steps "
+                                  "(0: never)", low=0),
+            "seed_band": Param(3.0, "float", "particle level set: markers live in cells with "
+                               "|phi| < this many cells", low=1.0, high=8.0),
+            "radius_min": Param(0.1, "float", "particle level set: smallest marker radius, "
+                                "in cells", low=0.0, low_open=True, high=1.0),
+            "radius_max": Param(0.5, "float", "particle level set: largest marker radius, "
+                                "in cells", low=0.0, low_open=True, high=1.0),
+            "escape_cells": Param(1.0, "float", "particle level set: a marker this many cells "
+                                  "on the wrong side leaves the level set (air markers become "
+                                  "escaped bubbles)", low=0.0),
             "reinit_every": Param(1, "int", "reinitialise phi every N steps (0: never)", low=0),
             "reinit_band": Param(8.0, "float", "distances needed within this many cells of the "
                                  "interface; |phi| is clamped beyond (0: whole domain)", low=0.0),

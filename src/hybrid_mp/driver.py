@@ -129,7 +129,10 @@ def make_stages(config):
     Navier-Stokes: the level set advected by u^n, then the flow (self-advection, forces,
     projection with the density of the new phi).
     """
-    from hybrid_mp.levelset import LevelSet
+    if config["levelset"]["method"] == "particle":
+        from hybrid_mp.pls import ParticleLevelSet as LevelSet
+    else:
+        from hybrid_mp.levelset import LevelSet
 
     if config["flow"]["model"] == "prescribed":
         from hybrid_mp.flow import PrescribedFlow
@@ -155,9 +158,13 @@ def build(config, outdir, restart=None, quiet=False, max_steps=None):
         stage.setup(state, restart=restart is not None)
     first_frame = 0
     if restart is not None:
-        meta = read_checkpoint(restart, grid, state_fields(state))
+        particle_sets = {}
+        meta = read_checkpoint(restart, grid, state_fields(state), particle_sets)
         state.time, state.step, first_frame = float(meta["time"]), int(meta["step"]), int(meta["frame"])
         state.meta.update({k[5:]: v for k, v in meta.items() if k.startswith("meta.")})
+        for stage in stages:  # stages holding particles take theirs back (collective)
+            if hasattr(stage, "restore"):
+                stage.restore(state, particle_sets)
 
     name = config["scene"]["name"] or "run"
     header = "resolved config of this run; " + ", ".join(f"{k} {v}" for k, v in versions().items())

@@ -26,7 +26,22 @@ def water_volume(phi):
     return phi.sum(heaviside_water(phi.owned, phi.grid.h)) * phi.grid.cell_volume
 
 
+def inflow_phi(config, grid, X, t):
+    """The level set of the water an inflow patch adds at time t (a short cylinder inside the
+    patch, 2 h deep) at points X = (X, Y, Z) (broadcastable), or None when no inflow runs."""
+    inflow = config["inflow"]
+    if inflow["face"] == "none" or not inflow["t_start"] <= t <= inflow["t_stop"]:
+        return None
+    d = "xyz".index(inflow["face"][0])
+    wall = grid.origin[d] + (0.0 if inflow["face"].endswith("lower") else grid.size[d])
+    depth = np.abs(X[d] - wall) - 2.0 * grid.h
+    r = np.sqrt(sum((X[e] - inflow["center"][e]) ** 2 for e in range(grid.dim) if e != d))
+    return np.maximum(r - inflow["radius"], depth)
+
+
 class LevelSet(Stage):
+    """The plain level set (levelset.method = "plain"); `pls.ParticleLevelSet` extends it."""
+
     name = "levelset"
 
     def __init__(self, config):
@@ -63,16 +78,12 @@ class LevelSet(Stage):
         self._figures["reinit"] = int(bool(reinit))
 
     def _add_inflow_water(self, state, t):
-        inflow = self.config["inflow"]
-        if inflow["face"] == "none" or not inflow["t_start"] <= t <= inflow["t_stop"]:
-            return
         g, phi = state.grid, state.fields["phi"]
-        d = "xyz".index(inflow["face"][0])
         X = g.coordinates(g.cells)
-        wall = g.origin[d] + (0.0 if inflow["face"].endswith("lower") else g.size[d])
-        depth = np.abs(X[d] - wall) - 2.0 * g.h
-        r = np.sqrt(sum((X[e] - inflow["center"][e]) ** 2 for e in range(g.dim) if e != d))
-        np.minimum(phi.data, np.maximum(r - inflow["radius"], depth), out=phi.data)
+        water = inflow_phi(self.config, g, X, t)
+        if water is not None:
+            np.minimum(phi.data, water, out=phi.data)
+        return water is not None
 
     def _measure(self, state):
         vol = water_volume(state.fields["phi"])

@@ -1,0 +1,262 @@
+"""The particle level set (Enright, Fedkiw, Ferziger, Mitchell 2002): stage `levelset` with
+levelset.method = "particle" (the default).
+
+Reads `velocity`; writes `phi` (as the plain level set, `levelset.LevelSet`) and the marker
+particles. Markers are a `particles.Particles` set named "markers" with attributes
+`sign` (int8: +1 air, -1 water) and `radius`. Per step, in Enright's order:
+
+1. advect phi (the configured advection scheme) and the markers (midpoint RK2 in the MAC
+   velocity, `Particles.advect`, then `migrate`: markers cross rank boundaries there);
+   inflow water is added and air markers inside it dropped;
+2. correct phi with the escaped markers (sign * phi(x_p) < -radius): every escaped marker
+   gives phi_p = sign (r_p - |x - x_p|) at the cell centres of its interpolation stencil,
+   phi+ = max(phi, phi_p) over air markers, phi- = min(phi, phi_p) over water markers, and
+   phi = phi+ where |phi+| <= |phi-|, else phi-; other ranks' markers near a block come
+   from `Particles.ghosts`;
+3. reinitialise (keep_interface=True), correct again;
+4. markers still escaped are taken out: air markers in the water are HANDED OVER (below),
+   water markers in the air are counted and dropped; the others get
+   radius = clamp(sign * phi(x_p), radius_min h, radius_max h);
+5. every `levelset.reseed_every` steps: markers in cells outside the band |phi| < seed_band h
+   and those beyond the per-cell count are deleted (the highest ids go), cells in the band
+   with fewer markers get new ones (`kernels.pls.seed`: slot parity sets the sign, attraction
+   to a random phi goal in the band, at most 15 iterations).
+
+Random numbers come from the global cell index, the step and the marker's slot (a counter
+based hash), and ids from `Particles.add(keys=cell * count + slot)`, so seeding does not depend
+on the number of ranks. The id counter is kept in state.meta["pls_next_id"] and markers are
+written to checkpoints (particle set `markers`), so a restart continues the same run.
+
+Escaped-marker interface (the source of SPH bubbles)
+----------------------------------------------------
+`ParticleLevelSet.escaped` is a `Particles` set named "escaped" of the air markers handed
+over and not yet taken, attributes:
+
+    velocity (3)  the MAC velocity at the marker when it was handed over
+    radius        its radius (length units, in [radius_min h, radius_max h])
+    time          the simulated time at the end of the step it escaped in
+
+positions are where it escaped; ids are the marker ids. `take_escaped()` (local) returns this
+rank's pending markers as an `output.ParticleSet` with those attributes and "id", and clears
+them: the SPH component calls it once per step after the level-set stage. Until a consumer
+exists, they accumulate, are written each frame as particle set `escaped` and kept in
+checkpoints. Counts per step are diagnostics `levelset.escaped_air` (handed over) and
+`levelset.escaped_water` (water markers dropped in the air).
+"""
+
+import numpy as np
+
+from hybrid_mp.errors import SolverError
+from hybrid_mp.kernels import pls as K
+from hybrid_mp.levelset import LevelSet, inflow_phi
+from hybrid_mp.output import ParticleSet
+from hybrid_mp.particles import Particles
+
+ESCAPED_ATTRIBUTES = {"velocity": 3, "radius": 1, "time": 1}
+
+
+def markers_per_cell(config, dim):
+    n = config["levelset"]["markers_per_cell"]
+    return n if n > 0 else (16 if dim == 2 else 64)
+
+
+class ParticleLevelSet(LevelSet):
+    name = "levelset"
+
+    def __init__(self, config):
+        super().__init__(config)
+        ls = config["levelset"]
+        self.reseed_every = ls["reseed_every"]
+        self.seed_band = ls["seed_band"]
+        self.rmin_cells, self.rmax_cells = ls["radius_min"], ls["radius_max"]
+        self._escaped_total = 0
+
+    # -- setup / restart -------------------------------------------------------------------
+    def setup(self, state, restart=False):
+        g = state.grid
+        self.target = markers_per_cell(self.config, g.dim)
+        self.rmin, self.rmax = self.rmin_cells * g.h, self.rmax_cells * g.h
+        self.escape = self.config["levelset"]["escape_cells"] * g.h
+        self.markers = Particles(g, {"sign": 1, "radius": 1}, {"sign": np.int8}, name="markers",
+                                 out_of_domain="remove")
+        self.escaped = Particles(g, ESCAPED_ATTRIBUTES, name="escaped", out_of_domain="clamp")
+        self._geometry(g)
+        self._counts = dict.fromkeys(("corrected", "escaped_air", "escaped_water", "seeded",
+                                      "deleted", "markers", "band_cells"), 0)
+        super().setup(state, restart)
+        if not restart:
+            self._reseed(state, step=0)
+            state.meta["pls_next_id"] = self.markers.next_id
+            self._figures = self._measure_pls(state)
+
+    def restore(self, state, particle_sets):
+        """Collective, after a checkpoint was read: markers and escaped markers from its sets."""
+        next_id = int(state.meta["pls_next_id"])
+        empty = ParticleSet(np.zeros((0, 3)), {})
+        self.markers.load(particle_sets.get("markers", empty), next_id=next_id)
+        self.markers.migrate()
+        self.escaped.load(particle_sets.get("escaped", empty))
+        self.escaped.migrate()
+        self._figures = self._measure_pls(state)
+
+    def _geometry(self, g):
+        lay = g.cells
+        o, n = lay.owned_offset, lay.own_shape
+        self.own = np.array([o[0], o[0] + n[0], o[1], o[1] + n[1], o[2], o[2] + n[2]],
+                            dtype=np.int64)
+        self.org = np.array(g.local_origin(lay), dtype=float)
+        self.origin3 = np.zeros(3)
+        self.origin3[: g.dim] = g.origin
+        self.start = np.array(lay.own_start, dtype=np.int64)
+        self.shape = np.array(lay.own_shape, dtype=np.int64)
+        self.nglobal = np.array(g.n, dtype=np.int64)
+        self.lo = np.full(3, -np.inf)
+        self.hi = np.full(3, np.inf)
+        for d in range(g.dim):
+            if not g.periodic[d]:
+                self.lo[d] = g.origin[d]
+                self.hi[d] = g.origin[d] + g.n[d] * g.h
+        self.mask = np.zeros(lay.own_shape[::-1], dtype=np.uint8)
+
+    # -- one step --------------------------------------------------------------------------
+    def step(self, state, dt):
+        g, phi, vel = state.grid, state.fields["phi"], state.velocity
+        t_new = state.time + dt
+        self.advector.advect_scalar(phi, vel, dt)
+        self.markers.advect(vel, dt)
+        self.markers.migrate()
+        if self._add_inflow_water(state, t_new):
+            phi.update_ghosts()
+            self._drop_air_in_inflow(g, t_new)
+        ghosts = self.markers.ghosts(2.0 * g.h)
+        corrected = self._correct(phi, ghosts)
+        reinit = self.reinit_every and (state.step + 1) % self.reinit_every == 0
+        if reinit:
+            self.reinit.reinitialize(phi, keep_interface=True)
+            corrected += self._correct(phi, ghosts)
+        n_air, n_water = self._hand_over(state, vel, t_new)
+        step = state.step + 1
+        seeded = deleted = 0
+        if self.reseed_every and step % self.reseed_every == 0:
+            seeded, deleted = self._reseed(state, step)
+        else:
+            self._counts["band_cells"] = K.band_cells(phi.data, self.own, self.seed_band * g.h,
+                                                      self.mask)
+        state.meta["pls_next_id"] = self.markers.next_id
+        self._counts.update(corrected=corrected, escaped_air=n_air, escaped_water=n_water,
+                            seeded=seeded, deleted=deleted)
+        self._figures = self._measure_pls(state)
+        self._figures["reinit"] = int(bool(reinit))
+
+    def _correct(self, phi, ghosts):
+        """One error correction of phi from own and ghost escaped markers (returns local count)."""
+        m = self.markers
+        phip, phim = phi.data.copy(), phi.data.copy()
+        used = K.correct(phi.data, self.org, phi.grid.h, phi.grid.dim, self.own, m.positions,
+                         m["sign"], m["radius"], m.count, phip, phim)
+        if ghosts.count:
+            used += K.correct(phi.data, self.org, phi.grid.h, phi.grid.dim, self.own,
+                              ghosts.positions, ghosts["sign"], ghosts["radius"], ghosts.count,
+                              phip, phim)
+        K.merge(phi.data, phip, phim, self.own)
+        phi.update_ghosts()
+        return int(used)
+
+    def _hand_over(self, state, vel, t):
+        """Take out markers still escaped; adjust the radii of the others. Collective."""
+        m, phi = self.markers, state.fields["phi"]
+        flags = np.zeros(m.count, dtype=np.int8)
+        radius = m["radius"]
+        n_air, n_water = K.classify(phi.data, self.org, phi.grid.h, m.positions, m["sign"], radius,
+                                    m.count, self.rmin, self.rmax, self.escape, flags)
+        out = flags.astype(bool)
+        air = out & (m["sign"] > 0)
+        new = None
+        if air.any():
+            pos = m.positions[air]
+            new = ParticleSet(pos, {"id": np.array(m.ids[air]), "velocity": m.sample(vel, pos),
+                                    "radius": radius[air].copy(),
+                                    "time": np.full(int(air.sum()), float(t))})
+        self._append_escaped(new)
+        m.remove(out)
+        return int(n_air), int(n_water)
+
+    def _append_escaped(self, new):
+        """Collective: add handed-over markers (a ParticleSet with ids, or None) to `escaped`."""
+        total = self.escaped.comm.allreduce(0 if new is None else new.count)
+        if not total:
+            return
+        old = self.escaped.particle_set()
+        parts = [old] + ([new] if new is not None else [])
+        pos = np.concatenate([p.positions for p in parts])
+        attrs = {a: np.concatenate([p.attributes[a] for p in parts])
+                 for a in ["id", *ESCAPED_ATTRIBUTES]}
+        self.escaped.load(ParticleSet(pos, attrs), next_id=max(self.markers.next_id,
+                                                               self.escaped.next_id))
+        self._escaped_total += total
+
+    def take_escaped(self):
+        """Local: this rank's pending escaped markers (ParticleSet: id, velocity, radius, time),
+        removed from the pending set. Call on every rank (ranks may have none)."""
+        ps = self.escaped.particle_set()
+        taken = ParticleSet(ps.positions.copy(), {a: v.copy() for a, v in ps.attributes.items()})
+        self.escaped.remove(np.ones(self.escaped.count, dtype=bool))
+        return taken
+
+    def _drop_air_in_inflow(self, g, t):
+        m = self.markers
+        pos = m.positions
+        water = inflow_phi(self.config, g, (pos[:, 0], pos[:, 1], pos[:, 2]), t)
+        if water is not None and m.count:
+            m.remove((water <= 0) & (m["sign"] > 0))
+
+    def _reseed(self, state, step):
+        """Delete markers outside the band or beyond the per-cell count; fill band cells."""
+        g, phi, m = state.grid, state.fields["phi"], self.markers
+        band = self.seed_band * g.h
+        self._counts["band_cells"] = K.band_cells(phi.data, self.own, band, self.mask)
+        counts = np.zeros(self.mask.shape, dtype=np.int64)
+        delete = np.zeros(m.count, dtype=np.int8)
+        K.count_cells(m.positions, m.count, g.dim, self.origin3, g.h, self.start, self.shape,
+                      self.mask, self.target, counts, delete)
+        deleted = m.remove(delete.astype(bool))
+        need = int(np.where(self.mask > 0, np.maximum(self.target - counts, 0), 0).sum())
+        pos = np.zeros((need, 3))
+        sign = np.zeros(need)
+        radius = np.zeros(need)
+        keys = np.zeros(need, dtype=np.int64)
+        k = K.seed(phi.data, self.org, g.h, g.dim, self.own, self.start, self.nglobal, self.mask,
+                   counts, self.target, step, band, self.rmin, self.rmax, self.origin3, self.lo,
+                   self.hi, pos, sign, radius, keys)
+        space = int(np.prod(self.nglobal)) * self.target
+        m.add(pos[:k], keys=keys[:k], key_space=space, sign=sign[:k].astype(np.int8),
+              radius=radius[:k])
+        stats = m.migrate()
+        if stats["removed"]:
+            raise SolverError(f"pls: {stats['removed']} seeded markers fell outside the domain")
+        return int(k), int(deleted)
+
+    # -- diagnostics / output --------------------------------------------------------------
+    def _measure_pls(self, state):
+        fig = self._measure(state)
+        c = self._counts
+        local = np.array([self.markers.count, c["corrected"], c["escaped_air"], c["escaped_water"],
+                          c["seeded"], c["deleted"], c["band_cells"], self.escaped.count],
+                         dtype=np.int64)
+        from mpi4py import MPI
+
+        total = np.empty_like(local)
+        state.grid.comm.Allreduce(local, total, op=MPI.SUM)
+        names = ("markers", "corrected", "escaped_air", "escaped_water", "seeded", "deleted",
+                 "band_cells", "escaped_pending")
+        fig.update({k: int(v) for k, v in zip(names, total)})
+        fig["reinit"] = 0
+        return fig
+
+    def cell_outputs(self, state):
+        out = super().cell_outputs(state)
+        out["refinement"] = self.mask.astype(float)
+        return out
+
+    def particle_outputs(self, state):
+        return {"markers": self.markers.particle_set(), "escaped": self.escaped.particle_set()}

@@ -1,0 +1,142 @@
+"""Particle level set: kernels, 1 vs 2 ranks, restart with markers, escaped markers, config."""
+
+import numpy as np
+import pytest
+
+from conftest import run_hybrid
+
+
+def checkpoint(outdir):
+    """phi, the marker set, the escaped set and meta of the newest checkpoint of a run."""
+    from hybrid_mp.checkpoint import latest_checkpoint
+    from hybrid_mp.stack import h5py
+
+    with h5py().File(latest_checkpoint(str(outdir)), "r") as f:
+        out = {"phi": f["fields"]["phi"][...]}
+        for name in ("markers", "escaped"):
+            g = f["particles"][name]
+            out[name] = {"positions": g["positions"][...]}
+            out[name].update({a: g["attributes"][a][...] for a in g["attributes"]})
+        out["meta"] = {k: f["meta"].attrs[k] for k in f["meta"].attrs if k != "__kinds__"}
+    for name in ("markers", "escaped"):
+        order = np.argsort(out[name]["id"]) if len(out[name]["positions"]) else []
+        out[name] = {k: v[order] for k, v in out[name].items()}
+    return out
+
+
+# -- kernels ------------------------------------------------------------------------------
+def test_counter_random_numbers_are_deterministic_and_uniform():
+    from hybrid_mp.kernels.pls import uniform
+
+    a = np.array([uniform(c, 7, s, 0) for c in range(200) for s in range(16)])
+    b = np.array([uniform(c, 7, s, 0) for c in range(200) for s in range(16)])
+    assert np.array_equal(a, b)
+    assert 0 <= a.min() and a.max() < 1
+    assert abs(a.mean() - 0.5) < 0.02 and abs(a.var() - 1 / 12) < 0.01
+    assert uniform(1, 7, 0, 0) != uniform(1, 8, 0, 0) != uniform(1, 7, 0, 1)
+
+
+def test_escaped_marker_correction_and_merge():
+    from hybrid_mp.kernels.pls import classify, correct, merge
+
+    h = 1.0
+    phi = np.full((1, 6, 6), -2.0)  # all water; local point (i, j) at ((i, j) + 0.5) h
+    org = np.array([0.5, 0.5, 0.0])
+    own = np.array([0, 6, 0, 6, 0, 1], dtype=np.int64)
+    pos = np.array([[3.0, 3.0, 0.0], [1.0, 1.0, 0.0]])  # an air marker deep in water; a water one
+    sign = np.array([1, -1], dtype=np.int8)
+    radius = np.array([0.5, 0.5])
+    phip, phim = phi.copy(), phi.copy()
+    assert correct(phi, org, h, 2, own, pos, sign, radius, 2, phip, phim) == 1
+    merge(phi, phip, phim, own)
+    d = np.sqrt(0.5)  # centre of the marker's cell stencil to the marker
+    assert np.allclose(phi[0, 2:4, 2:4], 0.5 - d)  # max(-2, r - d): the sphere appears
+    assert (phi[0, :2] == -2).all() and (phi[0, 4:] == -2).all()
+    out = np.zeros(2, dtype=np.int8)
+    assert classify(phi, org, h, pos, sign, radius, 2, 0.1, 0.5, 1.0, out) == (0, 0)
+    assert classify(phi, org, h, pos, sign, radius, 2, 0.1, 0.5, 0.0, out) == (1, 0)
+    assert list(out) == [1, 0]
+    assert radius[1] == 0.5  # the water marker is 2 h inside: radius clamped to 0.5 h
+
+
+# -- whole runs ---------------------------------------------------------------------------
+ZALESAK = ["zalesak", "--set", "grid.resolution=50", "--t-end", "157", "--frames", "2", "--quiet"]
+
+
+@pytest.mark.mpi
+def test_one_and_two_ranks_agree(tmp_path):
+    runs = {}
+    for n in (1, 2):
+        out = tmp_path / f"n{n}"
+        run_hybrid([*ZALESAK, "--output", out], nprocs=n)
+        runs[n] = checkpoint(out)
+    a, b = runs[1], runs[2]
+    assert a["meta"]["step"] == b["meta"]["step"]
+    dphi = np.abs(a["phi"] - b["phi"]).max()
+    ma, mb = a["markers"], b["markers"]
+    assert len(ma["id"]) > 1000
+    same = np.array_equal(ma["id"], mb["id"])
+    dpos = np.abs(ma["positions"] - mb["positions"]).max() if same else np.inf
+    print(f"1 vs 2 ranks after {a['meta']['step']} steps: max |dphi| = {dphi:.3e}, "
+          f"{len(ma['id'])} markers, same ids: {same}, max |dx| = {dpos:.3e}")
+    assert dphi <= 1e-10
+    assert same and np.array_equal(ma["sign"], mb["sign"])
+    assert dpos <= 1e-10 and np.abs(ma["radius"] - mb["radius"]).max() <= 1e-10
+    assert a["meta"]["meta.pls_next_id"] == b["meta"]["meta.pls_next_id"]
+
+
+@pytest.mark.mpi
+def test_restart_with_markers_equals_the_uninterrupted_run(tmp_path):
+    args = ["zalesak", "--set", "grid.resolution=40", "--t-end", "120", "--frames", "6",
+            "--quiet", "--set", "levelset.reseed_every=5"]
+    full, part = tmp_path / "full", tmp_path / "part"
+    run_hybrid([*args, "--output", full])
+    run_hybrid([*args, "--output", part, "--checkpoint-every", "1", "--steps", "13"], nprocs=2)
+    run_hybrid(["--restart", part, "--quiet"])
+    a, b = checkpoint(full), checkpoint(part)
+    assert a["meta"]["step"] == b["meta"]["step"]
+    assert a["meta"]["meta.pls_next_id"] == b["meta"]["meta.pls_next_id"]
+    assert np.array_equal(a["markers"]["id"], b["markers"]["id"])
+    dphi = np.abs(a["phi"] - b["phi"]).max()
+    dpos = np.abs(a["markers"]["positions"] - b["markers"]["positions"]).max()
+    print(f"restart: max |dphi| = {dphi:.3e}, max |dx| = {dpos:.3e}")
+    assert dphi <= 1e-10 and dpos <= 1e-10
+
+
+def test_levels_zero_is_the_uniform_grid_and_plain_method_is_unchanged(tmp_path):
+    base = ["zalesak", "--set", "grid.resolution=32", "--t-end", "60", "--frames", "1", "--quiet"]
+    run_hybrid([*base, "--output", tmp_path / "a"])
+    run_hybrid([*base, "--set", "grid.levels=0", "--output", tmp_path / "b"])
+    a, b = checkpoint(tmp_path / "a"), checkpoint(tmp_path / "b")
+    assert np.array_equal(a["phi"], b["phi"])
+    assert np.array_equal(a["markers"]["positions"], b["markers"]["positions"])
+    # the plain method has no markers and still runs (its own whole-run tests: test_runs.py)
+    run_hybrid([*base, "--set", "levelset.method=plain", "--output", tmp_path / "p"])
+    proc = run_hybrid([*base, "--set", "grid.levels=2", "--output", tmp_path / "c"], check=False)
+    assert proc.returncode == 2 and "grid.levels" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.mpi
+def test_escaped_markers_are_handed_over_and_a_rank_without_markers_does_not_hang(tmp_path):
+    # A small disk in one corner: on 2 ranks one of them holds (almost) no markers. With
+    # escape_cells = 0 every marker on the wrong side leaves the level set.
+    out = tmp_path / "e"
+    run_hybrid(["zalesak", "--set", "grid.resolution=40", "--set", "initial.center=[22.0, 22.0]",
+                "--set", "initial.radius=10.0", "--set", "initial.slot_length=12.0",
+                "--set", "levelset.escape_cells=0.0", "--t-end", "40", "--frames", "2",
+                "--quiet", "--output", out], nprocs=2)
+    c = checkpoint(out)
+    esc = c["escaped"]
+    import csv
+
+    rows = list(csv.DictReader(open(out / "diagnostics.csv")))
+    handed = sum(int(r["levelset.escaped_air"]) for r in rows)
+    assert handed == len(esc["id"]) == int(rows[-1]["levelset.escaped_pending"]) > 0
+    assert set(esc) >= {"positions", "id", "velocity", "radius", "time"}
+    assert esc["velocity"].shape == (handed, 3) and (esc["radius"] > 0).all()
+    assert not set(esc["id"]) & set(c["markers"]["id"])  # taken out of the markers
+    from test_output import read_xdmf
+
+    series = read_xdmf(out / "zalesak.xdmf")
+    assert len(series) == 3
