@@ -51,20 +51,44 @@ def _parser():
     return p
 
 
-def split_petsc_args(extras):
-    """Leftover arguments are PETSc options (single dash) and their values; anything else is bad."""
+def _is_number(text):
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def split_argv(argv):
+    """(our arguments, PETSc options): a single-dash word (not a number, not -h) starts a
+    PETSc option and takes the next word as its value unless that starts with a dash. PETSc
+    options therefore go after the scene: `hybrid-mp SCENE -log_view`."""
+    ours, petsc_args = [], []
+    i = 0
+    while i < len(argv):
+        arg = argv[i]
+        if arg.startswith("-") and not arg.startswith("--") and arg != "-h" and not _is_number(arg):
+            petsc_args.append(arg)
+            nxt = argv[i + 1] if i + 1 < len(argv) else None
+            if nxt is not None and (not nxt.startswith("-") or _is_number(nxt)):
+                petsc_args.append(nxt)
+                i += 1
+        else:
+            ours.append(arg)
+        i += 1
+    return ours, petsc_args
+
+
+def check_extras(extras):
+    """Arguments argparse did not know are errors: name the closest option."""
     known = [a for action in _parser()._actions for a in action.option_strings]
-    petsc_args = []
-    for i, arg in enumerate(extras):
+    for arg in extras:
         if arg.startswith("--"):
             name = arg.split("=", 1)[0]
             match = difflib.get_close_matches(name, known, n=1, cutoff=0.6)
             hint = f"; did you mean {match[0]}?" if match else ""
             raise UsageError(f"unknown option {name}{hint} (PETSc options take a single dash)")
-        if not arg.startswith("-") and not (i > 0 and extras[i - 1].startswith("-")):
-            raise UsageError(f"unexpected argument '{arg}'")
-        petsc_args.append(arg)
-    return petsc_args
+        raise UsageError(f"unexpected argument '{arg}'")
 
 
 def main(argv=None):
@@ -81,8 +105,9 @@ def main(argv=None):
 
 
 def _main(argv):
-    args, extras = _parser().parse_known_args(argv)
-    petsc_args = split_petsc_args(extras)
+    ours, petsc_args = split_argv(argv)
+    args, extras = _parser().parse_known_args(ours)
+    check_extras(extras)
     if args.list:
         from hybrid_mp.scenes import describe_scenes
 

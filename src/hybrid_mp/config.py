@@ -229,14 +229,24 @@ def defaults(schema):
     return {sec: {k: p.default for k, p in params.items()} for sec, params in schema.items()}
 
 
+# Sections whose other keys are the parameters of the entry one key selects.
+SELECTORS = {"initial": "shape", "velocity": "field"}
+
+
 def merge(base, override, origin):
-    """Deep-merge `override` into a copy of `base`; `origin` names the source in errors."""
+    """Deep-merge `override` into a copy of `base`; `origin` names the source in errors.
+
+    Choosing another initial shape or velocity field drops the parameters of the old one.
+    """
     out = {sec: dict(vals) for sec, vals in base.items()}
     if not isinstance(override, dict):
         raise UsageError(f"{origin}: expected TOML tables")
     for sec, vals in override.items():
         if not isinstance(vals, dict):
             raise UsageError(f"{origin}: '{sec}' must be a table [{sec}], not a value")
+        key = SELECTORS.get(sec)
+        if key in vals and vals[key] != out.get(sec, {}).get(key):
+            out[sec] = {}
         out.setdefault(sec, {}).update(vals)
     return out
 

@@ -227,7 +227,7 @@ class Projection:
             d = AXES.index(face[0])
             if self.boundary[face] == "open" and self.boundary_plane(d, face.split("_")[1]) is not None:
                 plane = beta[d][self._plane_index(d, face)]
-                plane[mask] = 0.0
+                plane[mask.reshape(plane.shape)] = 0.0
         return beta
 
     def boundary_plane(self, d, side):

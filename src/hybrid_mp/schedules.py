@@ -88,31 +88,33 @@ class Checkpointing(Schedule):
 
 
 class DiagnosticsLog(Schedule):
-    """One CSV row a step on rank 0 (`diagnostics.csv`); a restart keeps rows up to its step."""
+    """One CSV row a step (`diagnostics.csv`), written by rank 0; a restart keeps the rows up
+    to its step. Every rank computes the row: probes reduce over the ranks."""
 
     def __init__(self, path, comm):
         self.path, self.comm = path, comm
         self.file = None
 
     def start(self, sim):
+        row = sim.figures()
         if self.comm.rank != 0:
             return
         rows, step = [], sim.state.step
         if step > 0 and os.path.exists(self.path):
             with open(self.path, newline="") as f:
                 rows = [r for r in csv.DictReader(f) if int(r["step"]) <= step]
-        self.columns = list(sim.figures())
         self.file = open(self.path, "w", newline="")
-        self.writer = csv.DictWriter(self.file, self.columns, extrasaction="ignore")
+        self.writer = csv.DictWriter(self.file, list(row), extrasaction="ignore")
         self.writer.writeheader()
         self.writer.writerows(rows)
         if step == 0:
-            self.writer.writerow(sim.figures())
+            self.writer.writerow({k: _fmt(v) for k, v in row.items()})
         self.file.flush()
 
     def after_step(self, sim):
+        row = sim.figures()
         if self.file:
-            self.writer.writerow({k: _fmt(v) for k, v in sim.figures().items()})
+            self.writer.writerow({k: _fmt(v) for k, v in row.items()})
             self.file.flush()
 
     def finish(self, sim, completed):

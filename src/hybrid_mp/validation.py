@@ -52,7 +52,121 @@ def kinematic(quick=False):
         sys.stdout.flush()
 
 
-CASES = {"kinematic": kinematic}
+def read_diagnostics(outdir):
+    """diagnostics.csv of a run as {column: numpy array} (rank 0 wrote it)."""
+    import csv
+
+    import numpy as np
+
+    with open(os.path.join(outdir, "diagnostics.csv"), newline="") as f:
+        rows = list(csv.DictReader(f))
+    out = {}
+    for key in rows[0]:
+        try:
+            out[key] = np.array([float(r[key]) if r[key] != "" else np.nan for r in rows])
+        except ValueError:
+            out[key] = np.array([r[key] for r in rows])
+    return out
+
+
+def _table(rows, header):
+    print("| " + " | ".join(header) + " |")
+    print("|" + "---|" * len(header))
+    for row in rows:
+        print("| " + " | ".join(str(c) for c in row) + " |")
+    sys.stdout.flush()
+
+
+def _pct(value, ref):
+    return f"{100 * (value - ref) / ref:+.2f}%"
+
+
+# Hysing et al. 2009 (../shared/reference/physics.md)
+HYSING = {1: {"u_max": 0.2417, "t_u_max": 0.921, "yc3": 1.0813, "circ_min": 0.9013},
+          2: {"yc3": 1.138}}
+HYSING_CASE2 = ["fluid.rho_air=1.0", "fluid.mu_air=0.1", "fluid.sigma=1.96"]
+
+
+def _bubble_row(d):
+    import numpy as np
+
+    t, v, yc, circ = d["time"], d["bubble.rise_velocity"], d["bubble.centroid_y"], d["bubble.circularity"]
+    iu, ic = int(np.nanargmax(v)), int(np.nanargmin(circ))
+    return {"u_max": v[iu], "t_u_max": t[iu], "yc3": float(np.interp(3.0, t, yc)),
+            "circ_min": circ[ic], "t_circ_min": t[ic]}
+
+
+def hysing(quick=False):
+    """Hysing's 2D rising bubble: case 1 at h = 1/40 and 1/80, case 2 at 1/80."""
+    runs = [(1, 40)] if quick else [(1, 40), (1, 80), (2, 80)]
+    rows = []
+    for case, cells in runs:
+        sets = [f"grid.resolution={2 * cells}"] + (HYSING_CASE2 if case == 2 else [])
+        outdir = os.path.join("output", "validation", f"hysing{case}-h{cells}")
+        sim, wall = run_case("rising-bubble", sets, outdir)
+        if sim.state.grid.comm.rank != 0:
+            continue
+        m = _bubble_row(read_diagnostics(outdir))
+        ref = HYSING[case]
+        for key, label in (("u_max", "max rise velocity"), ("t_u_max", "its time"),
+                           ("yc3", "centroid y_c(3)"), ("circ_min", "min circularity")):
+            if key in ref:
+                rows.append((case, f"1/{cells}", label, f"{m[key]:.4f}", ref[key],
+                             _pct(m[key], ref[key]), f"{wall:.0f}"))
+        if "circ_min" in ref:
+            rows.append((case, f"1/{cells}", "min circularity time", f"{m['t_circ_min']:.3f}",
+                         1.9, _pct(m["t_circ_min"], 1.9), ""))
+    if rows:
+        _table(rows, ["case", "h", "figure", "hybrid_mp", "reference", "difference", "wall s"])
+
+
+# Martin and Moyce 1952: (T, Z) with T = t sqrt(2 g / a), Z = front / a
+MARTIN_MOYCE = [(0.832, 1.217), (1.219, 1.474), (1.997, 2.292), (2.547, 2.995), (3.345, 4.134),
+                (4.034, 4.944), (4.418, 5.881), (5.091, 6.980), (5.685, 7.945), (6.306, 8.966)]
+
+
+def dam_break(quick=False):
+    """Martin and Moyce's dam break: front Z against T beside the measured points."""
+    import math
+
+    import numpy as np
+
+    a, g = 0.1, 9.81
+    cases = [("dam-break", ["grid.resolution=80"] if quick else [])]
+    for scene, sets in cases:
+        outdir = os.path.join("output", "validation", scene)
+        sim, wall = run_case(scene, sets, outdir)
+        if sim.state.grid.comm.rank != 0:
+            continue
+        d = read_diagnostics(outdir)
+        T = d["time"] * math.sqrt(2 * g / a)
+        Z = d["front.x"] / a
+        rows = []
+        for tr, zr in MARTIN_MOYCE:
+            if tr <= T[-1]:
+                z = float(np.interp(tr, T, Z))
+                rows.append((scene, f"{tr:.3f}", f"{z:.3f}", zr, _pct(z, zr)))
+        _table(rows, ["scene", "T", "Z hybrid_mp", "Z Martin-Moyce", "difference"])
+        print(f"({scene}: {sim.state.step} steps, {wall:.0f} s)")
+
+
+def bubble_3d(quick=False):
+    """Adelsberger et al.'s 3D rising bubble: the maximum rise velocity beside 0.357."""
+    sets = ["grid.resolution=32"] if quick else []
+    outdir = os.path.join("output", "validation", "rising-bubble-3d")
+    sim, wall = run_case("rising-bubble-3d", sets, outdir)
+    if sim.state.grid.comm.rank == 0:
+        m = _bubble_row(read_diagnostics(outdir))
+        h = 1.0 / (sim.state.grid.n[1] / 2)
+        _table([("rising-bubble-3d", f"1/{round(1 / h)}", f"{m['u_max']:.4f}", 0.357,
+                 _pct(m["u_max"], 0.357), f"{m['t_u_max']:.3f} (ref. about 0.88)",
+                 f"{wall:.0f}")],
+               ["scene", "h", "max rise velocity", "reference", "difference", "its time",
+                "wall s"])
+
+
+CASES = {"kinematic": kinematic, "hysing": hysing, "dam-break": dam_break,
+         "bubble-3d": bubble_3d}
 
 
 def main(argv=None):
@@ -67,3 +181,38 @@ def main(argv=None):
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def pls(quick=False):
+    """Particle vs plain level set: area/volume of phi <= 0 at the end relative to the start.
+
+    zalesak after one revolution, vortex at T = 8, deformation at t = T (the shape returns,
+    so the exact ratio is 1); both advection schemes for zalesak. Base grids coarser than the
+    leaf (grid.levels > 0) are not implemented yet.
+    """
+    res = {"zalesak": 50 if quick else 100, "vortex": 64 if quick else 128,
+           "deformation": 32 if quick else 64}
+    cases = [("zalesak", m, s) for s in ("semi-lagrangian", "bfecc") for m in ("plain", "particle")]
+    cases += [(sc, m, "bfecc") for sc in ("vortex", "deformation") for m in ("plain", "particle")]
+    rows = []
+    for scene, method, scheme in cases:
+        sets = [f"grid.resolution={res[scene]}", f"advection.scheme={scheme}",
+                f"levelset.method={method}", "output.frames=1"]
+        outdir = os.path.join("output", "validation", f"pls-{scene}-{res[scene]}-{method}-{scheme}")
+        sim, wall = run_case(scene, sets, outdir)
+        fig = sim.figures()
+        rows.append((scene, res[scene], method, scheme, sim.state.step, fig["levelset.volume_ratio"],
+                     fig.get("levelset.markers", 0), wall))
+    if sim.state.grid.comm.rank == 0:
+        print("| scene | leaf cells | method | scheme | steps | final/initial | loss | markers "
+              "| wall s |")
+        print("|---|---|---|---|---|---|---|---|---|")
+        for scene, r, method, scheme, steps, ratio, markers, wall in rows:
+            print(f"| {scene} | {r} | {method} | {scheme} | {steps} | {ratio:.4f} | "
+                  f"{100 * (1 - ratio):+.2f}% | {markers} | {wall:.1f} |")
+        print("reference: exact ratio 1; plain baselines (docs/validation.md): zalesak 100 "
+              "BFECC 2.93% loss, SL 38.2%; deformation 64^3 BFECC about 18.6%")
+        sys.stdout.flush()
+
+
+CASES["pls"] = pls

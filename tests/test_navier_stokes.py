@@ -1,0 +1,122 @@
+"""The two-phase Navier-Stokes stage: balance at rest, surface tension, ranks, solver errors."""
+
+import argparse
+
+import numpy as np
+import pytest
+
+from conftest import run_hybrid
+from test_cli import one_line_error
+
+
+def run_steps(tmp_path, scene, sets, steps):
+    """Build and run `scene` in-process for `steps` steps; return the Simulation."""
+    from hybrid_mp import driver
+
+    args = argparse.Namespace(scene=scene, config=[], sets=sets, t_end=None, frames=None,
+                              interval=None, checkpoint_every=None, steps=steps)
+    config = driver.resolve_config(args)
+    driver.prepare_output(str(tmp_path))
+    sim, _ = driver.build(config, str(tmp_path), quiet=True, max_steps=steps)
+    sim.run()
+    return sim
+
+
+def test_hydrostatic_pool_stays_at_rest(tmp_path):
+    sim = run_steps(tmp_path, "dam-break", ["initial.shape=pool", "initial.depth=0.1",
+                                            "grid.resolution=80"], 30)
+    umax = sim.state.velocity.max_component()
+    g_t = 9.81 * sim.state.time  # the speed gravity alone would give in that time
+    print(f"hydrostatic pool: max |u| = {umax:.2e} after t = {sim.state.time:.3f} (g t = {g_t:.2f})")
+    assert umax < 1e-8 * g_t
+
+
+def test_static_droplet_laplace_jump_and_spurious_currents(tmp_path):
+    sigma, mu, radius = 1.0, 1.0, 0.25
+    sim = run_steps(tmp_path, "rising-bubble", [
+        "initial.shape=sphere", f"initial.radius={radius}", "initial.center=[0.5, 1.0]",
+        "fluid.gravity=[0, 0]", "grid.resolution=64", "fluid.rho_air=1.0",
+        "fluid.mu_air=0.1", f"fluid.sigma={sigma}", f"fluid.mu_water={mu}"], 100)
+    g = sim.state.grid
+    X, Y, _ = g.coordinates(g.cells, ghosted=False)
+    r = np.broadcast_to(np.sqrt((X - 0.5) ** 2 + (Y - 1.0) ** 2), g.cells.own_shape[::-1])
+    p = sim.state.fields["pressure"].owned
+    jump = p[r < 0.1].mean() - p[r > 0.4].mean()
+    umax = sim.state.velocity.max_component()
+    print(f"static droplet: pressure jump {jump:.4f} (Laplace sigma/R = {sigma / radius:.4f}), "
+          f"spurious max |u| = {umax:.2e} = {umax * mu / sigma:.1e} sigma/mu")
+    assert abs(jump - sigma / radius) < 0.05 * sigma / radius
+    # CSF with a level-set curvature: capillary numbers of 1e-3 to 1e-2 are typical
+    assert umax < 1e-2 * sigma / mu
+
+
+def final_state(outdir):
+    from hybrid_mp.checkpoint import latest_checkpoint
+    from hybrid_mp.stack import h5py
+
+    with h5py().File(latest_checkpoint(str(outdir)), "r") as f:
+        fields = f["fields"]
+        out = {"phi": fields["phi"][...], "pressure": fields["pressure"][...]}
+        out.update({k: fields["velocity"][k][...] for k in fields["velocity"]}
+                   if "velocity" in fields and hasattr(fields["velocity"], "keys")
+                   else {k: fields[k][...] for k in fields if k.startswith("velocity")})
+    return out
+
+
+@pytest.mark.mpi
+def test_one_and_two_ranks_agree_to_solver_tolerance(tmp_path):
+    args = ["rising-bubble", "--set", "grid.resolution=48", "--steps", "15", "--quiet",
+            "--set", "pressure.rtol=1e-10"]
+    runs = {}
+    for n in (1, 2):
+        run_hybrid([*args, "--output", tmp_path / f"n{n}"], nprocs=n, timeout=300)
+        runs[n] = final_state(tmp_path / f"n{n}")
+    scale = max(np.abs(v).max() for k, v in runs[1].items() if k.startswith("velocity"))
+    for key in runs[1]:
+        diff = np.abs(runs[1][key] - runs[2][key]).max()
+        ref = np.abs(runs[1][key]).max()
+        print(f"{key}: max |1 rank - 2 ranks| = {diff:.2e} (field max {ref:.2e})")
+        tol = 1e-7 * (scale if key.startswith("velocity") else ref)
+        assert diff <= tol, key
+
+
+def test_divergence_after_projection_is_at_solver_precision(tmp_path):
+    sim = run_steps(tmp_path, "rising-bubble", ["grid.resolution=48", "pressure.rtol=1e-12",
+                                                "boundary.y_upper=open"], 10)
+    stage = sim.stages[-1]
+    div = np.abs(stage.projection.divergence(sim.state.velocity)).max()
+    scale = sim.state.velocity.max_component() / sim.state.grid.h
+    print(f"max |div u| = {div:.2e}, relative to max|u|/h: {div / scale:.2e}")
+    assert div < 1e-9 * scale
+
+
+def test_bad_petsc_option_is_one_line():
+    err = one_line_error(run_hybrid(["rising-bubble", "--set", "grid.resolution=16", "--steps",
+                                     "1", "--quiet", "--output", "/tmp/hybrid_mp_unused",
+                                     "--overwrite", "-pressure_ksp_type", "nonsense"],
+                                    check=False))
+    assert "nonsense" in err and "pressure_" in err
+
+
+def test_diverging_solver_stops_with_the_reason_and_keeps_the_checkpoint(tmp_path):
+    out = tmp_path / "run"
+    run_hybrid(["rising-bubble", "--set", "grid.resolution=16", "--steps", "3", "--quiet",
+                "--output", out])
+    before = sorted(p.name for p in (out / "checkpoints").iterdir())
+    proc = run_hybrid(["--restart", out, "--steps", "3", "--quiet",
+                       "-pressure_ksp_max_it", "1", "-pressure_ksp_rtol", "1e-14"], check=False)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    line = proc.stderr.strip()
+    assert len(line.splitlines()) == 1 and "DIVERGED_ITS" in line, line
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == before
+
+
+def test_inflow_fills_the_box_through_the_patch(tmp_path):
+    sim = run_steps(tmp_path, "wall-pour", ["grid.resolution=16"], 20)
+    water = sim.stages[0].figures()["volume"]
+    # water that entered: speed * patch area * time, give or take the patch's cell coverage
+    inflow = sim.state.config["inflow"]
+    expected = inflow["speed"] * np.pi * inflow["radius"] ** 2 * sim.state.time
+    print(f"wall pour: water volume {water:.3e} after t = {sim.state.time:.3f}; "
+          f"inflow rate x time = {expected:.3e}")
+    assert 0.3 * expected < water < 3 * expected
