@@ -44,6 +44,8 @@ checkpoints. Counts per step are diagnostics `levelset.escaped_air` (handed over
 `levelset.escaped_water` (water markers dropped in the air).
 """
 
+import time
+
 import numpy as np
 
 from hybrid_mp.errors import SolverError
@@ -53,6 +55,19 @@ from hybrid_mp.output import ParticleSet
 from hybrid_mp.particles import Particles
 
 ESCAPED_ATTRIBUTES = {"velocity": 3, "radius": 1, "time": 1}
+
+
+class _Clock:
+    """Wall seconds per phase of a step (`ParticleLevelSet.timings`, for the benchmark)."""
+
+    def __init__(self):
+        self.seconds = {}
+        self.t = time.perf_counter()
+
+    def __call__(self, phase):
+        now = time.perf_counter()
+        self.seconds[phase] = self.seconds.get(phase, 0.0) + now - self.t
+        self.t = now
 
 
 def markers_per_cell(config, dim):
@@ -122,19 +137,26 @@ class ParticleLevelSet(LevelSet):
     def step(self, state, dt):
         g, phi, vel = state.grid, state.fields["phi"], state.velocity
         t_new = state.time + dt
+        clock = _Clock()
         self.advector.advect_scalar(phi, vel, dt)
+        clock("advect_phi")
         self.markers.advect(vel, dt)
         self.markers.migrate()
+        clock("advect_markers")
         if self._add_inflow_water(state, t_new):
             phi.update_ghosts()
             self._drop_air_in_inflow(g, t_new)
         ghosts = self.markers.ghosts(2.0 * g.h)
         corrected = self._correct(phi, ghosts)
+        clock("correct")
         reinit = self.reinit_every and (state.step + 1) % self.reinit_every == 0
         if reinit:
             self.reinit.reinitialize(phi, keep_interface=True)
+            clock("reinit")
             corrected += self._correct(phi, ghosts)
+            clock("correct")
         n_air, n_water = self._hand_over(state, vel, t_new)
+        clock("hand_over")
         step = state.step + 1
         seeded = deleted = 0
         if self.reseed_every and step % self.reseed_every == 0:
@@ -142,6 +164,8 @@ class ParticleLevelSet(LevelSet):
         else:
             self._counts["band_cells"] = K.band_cells(phi.data, self.own, self.seed_band * g.h,
                                                       self.mask)
+        clock("reseed")
+        self.timings = clock.seconds
         state.meta["pls_next_id"] = self.markers.next_id
         self._counts.update(corrected=corrected, escaped_air=n_air, escaped_water=n_water,
                             seeded=seeded, deleted=deleted)

@@ -1,0 +1,82 @@
+"""Benchmark of the level-set stage: plain vs particle level set, cost per step and markers/s.
+
+    python bench/bench_levelset.py [--resolution 64] [--steps 10] [--dim 3]
+    mpirun -n 2 python bench/bench_levelset.py
+
+Runs the `deformation` scene (3D; `vortex` with --dim 2) through the driver for `--steps`
+steps after 2 warm-up steps (numba compiles, markers settle), with levelset.method = plain
+and = particle, and prints the level-set stage's wall seconds per step (MPI max over ranks,
+mean over the timed steps), the particle level set's phases (advect phi, advect + migrate
+markers, corrections with ghosts, reinit, hand-over, reseed/band) and the markers advected
+per second per rank (all markers / ranks / MPI max time of Particles.advect + migrate: on
+2 ranks the deformation sphere sits mostly in one rank's block, so this is load-imbalanced).
+
+The refinement mask (grid.levels > 0) is not implemented yet, so there is no masked-vs-
+uniform comparison: every figure here is for the uniform leaf grid.
+"""
+
+import argparse
+import os
+import tempfile
+
+import numpy as np
+
+from hybrid_mp.stack import init_petsc
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--resolution", type=int, default=64)
+    p.add_argument("--steps", type=int, default=10)
+    p.add_argument("--dim", type=int, default=3, choices=(2, 3))
+    args, rest = p.parse_known_args()
+    init_petsc(rest)
+    from mpi4py import MPI
+
+    from hybrid_mp import driver
+
+    comm = MPI.COMM_WORLD
+    scene = "deformation" if args.dim == 3 else "vortex"
+    out = tempfile.mkdtemp(prefix="bench_levelset_") if comm.rank == 0 else None
+    out = comm.bcast(out, root=0)
+    rows = []
+    for method in ("plain", "particle"):
+        ns = argparse.Namespace(scene=scene, config=[], t_end=None, frames=None, interval=None,
+                                checkpoint_every=None, steps=None,
+                                sets=[f"grid.resolution={args.resolution}",
+                                      f"levelset.method={method}", "output.frames=1"])
+        config = driver.resolve_config(ns)
+        run_dir = os.path.join(out, method)
+        driver.prepare_output(run_dir, overwrite=True)
+        sim, _ = driver.build(config, run_dir, quiet=True, max_steps=2)
+        sim.run()  # warm-up (compiles); ends with a checkpoint
+        stage = next(s for s in sim.stages if s.name == "levelset")
+        walls, phases, rates = [], {}, []
+        for _ in range(args.steps):
+            sim.max_steps, sim.steps_run = 1, 0
+            sim.schedules = []
+            sim.run()
+            walls.append(comm.allreduce(sim.stage_seconds["levelset"], op=MPI.MAX))
+            if method == "particle":
+                for k, v in stage.timings.items():
+                    phases.setdefault(k, []).append(comm.allreduce(v, op=MPI.MAX))
+                t = comm.allreduce(stage.timings["advect_markers"], op=MPI.MAX)
+                n_all = stage.markers.global_count()
+                rates.append(n_all / comm.size / t if t > 0 else 0.0)
+        markers = stage.markers.global_count() if method == "particle" else 0
+        rate = float(np.mean(rates)) if rates else 0.0
+        rows.append((method, float(np.mean(walls)), {k: float(np.mean(v)) for k, v in phases.items()},
+                     markers, rate))
+    if comm.rank == 0:
+        n = args.resolution
+        print(f"{scene}, {n}^{args.dim} uniform leaf grid, {comm.size} rank(s), "
+              f"mean of {args.steps} steps after 2 warm-up steps")
+        print("| method | s/step (levelset stage) | markers | markers advected /s/rank | phases s |")
+        print("|---|---|---|---|---|")
+        for method, wall, ph, markers, rate in rows:
+            phs = ", ".join(f"{k} {v:.3f}" for k, v in ph.items()) or "-"
+            print(f"| {method} | {wall:.3f} | {markers} | {rate:.3g} | {phs} |")
+
+
+if __name__ == "__main__":
+    main()
