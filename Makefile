@@ -2,8 +2,8 @@
 # Both set everything up first (Debian packages and the venv in .venv; idempotent).
 PY := .venv/bin/python
 NP ?= 2
-DEMO_SCENE ?= deformation
-DEMO_ARGS ?= --set grid.resolution=64
+DEMO_SCENE ?= pour
+DEMO_ARGS ?= --set grid.resolution=40 --t-end 1.0 --frames 20
 # Open MPI refuses to run as root without these; harmless otherwise.
 export OMPI_ALLOW_RUN_AS_ROOT := 1
 export OMPI_ALLOW_RUN_AS_ROOT_CONFIRM := 1
@@ -20,9 +20,9 @@ demo: setup
 test: setup
 	$(PY) -m pytest -q
 
+# Each benchmark on 1 and 2 ranks; the tables go to docs/performance.md by hand.
 bench: setup
-	$(PY) bench/bench_advection.py
-	mpirun -n 2 $(PY) bench/bench_advection.py
+	for b in bench/bench_*.py; do $(PY) $$b && mpirun -n 2 $(PY) $$b || exit 1; done
 
 clean:
 	rm -rf output .pytest_cache
