@@ -76,6 +76,14 @@ def _minmax_at(a, i, j, k):
 
 
 @inline
+def _beyond_rounding(val, qlo, qhi):
+    """1 if val leaves [qlo, qhi] by more than rounding: only those count as limited (values
+    in flat regions overshoot by an ulp and are reverted too, but say nothing of the scheme)."""
+    tol = 1e-12 * (abs(qlo) + abs(qhi))
+    return 1 if (qlo - val > tol or val - qhi > tol) else 0
+
+
+@inline
 def _lerp(a, x, y, z):
     i, j, k, fx, fy, fz, ok = _stencil(a.shape[0], a.shape[1], a.shape[2], x, y, z)
     if not ok:
@@ -196,8 +204,8 @@ def limited_pass(src, dst, u, v, w, s, dv, lo, hi, own, dim3, qn, qhat, limit):
                     if limit:
                         qlo, qhi = _minmax_at(qn, si, sj, sk)
                         if val < qlo or val > qhi:
+                            limited += _beyond_rounding(val, qlo, qhi)
                             val = qhat[k, j, i]
-                            limited += 1
                 else:
                     outside += 1
                     val = qhat[k, j, i]
@@ -233,8 +241,8 @@ def maccormack_pass(qhat, dst, u, v, w, s, dv, lo, hi, own, dim3, qn, limit):
                     if ok and ok2:
                         qlo, qhi = _minmax_at(qn, si, sj, sk)
                         if val < qlo or val > qhi:
+                            limited += _beyond_rounding(val, qlo, qhi)
                             val = here
-                            limited += 1
                     else:
                         outside += 1
                         val = here
