@@ -11,8 +11,10 @@ markers, corrections with ghosts, reinit, hand-over, reseed/band) and the marker
 per second per rank (all markers / ranks / MPI max time of Particles.advect + migrate: on
 2 ranks the deformation sphere sits mostly in one rank's block, so this is load-imbalanced).
 
-The refinement mask (grid.levels > 0) is not implemented yet, so there is no masked-vs-
-uniform comparison: every figure here is for the uniform leaf grid.
+Refinement: `--levels 0 1 2` runs each method with the LEAF resolution fixed at --resolution
+and the base grid --resolution / 2^L (grid.levels = L), and also prints the refined base
+cells (the mask) and the seconds per step per leaf cell. Steps are sized by the base grid,
+so a coarser base takes fewer, larger steps per unit time.
 """
 
 import argparse
@@ -29,6 +31,9 @@ def main():
     p.add_argument("--resolution", type=int, default=64)
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--dim", type=int, default=3, choices=(2, 3))
+    p.add_argument("--levels", type=int, nargs="+", default=[0],
+                   help="refinement levels to run at the same leaf resolution")
+    p.add_argument("--methods", nargs="+", default=["plain", "particle"])
     args, rest = p.parse_known_args()
     init_petsc(rest)
     from mpi4py import MPI
@@ -40,13 +45,14 @@ def main():
     out = tempfile.mkdtemp(prefix="bench_levelset_") if comm.rank == 0 else None
     out = comm.bcast(out, root=0)
     rows = []
-    for method in ("plain", "particle"):
+    for levels, method in ((L, m) for L in args.levels for m in args.methods):
+        base = args.resolution >> levels
         ns = argparse.Namespace(scene=scene, config=[], t_end=None, frames=None, interval=None,
                                 checkpoint_every=None, steps=None,
-                                sets=[f"grid.resolution={args.resolution}",
+                                sets=[f"grid.resolution={base}", f"grid.levels={levels}",
                                       f"levelset.method={method}", "output.frames=1"])
         config = driver.resolve_config(ns)
-        run_dir = os.path.join(out, method)
+        run_dir = os.path.join(out, f"{method}-{levels}")
         driver.prepare_output(run_dir, overwrite=True)
         sim, _ = driver.build(config, run_dir, quiet=True, max_steps=2)
         sim.run()  # warm-up (compiles); ends with a checkpoint
@@ -65,11 +71,13 @@ def main():
                 rates.append(n_all / comm.size / t if t > 0 else 0.0)
         markers = stage.markers.global_count() if method == "particle" else 0
         rate = float(np.mean(rates)) if rates else 0.0
-        rows.append((method, float(np.mean(walls)), {k: float(np.mean(v)) for k, v in phases.items()},
+        refined = sim.figures().get("levelset.refined_cells", "-")
+        rows.append((f"{method}, base {base}, levels {levels}, refined {refined}",
+                     float(np.mean(walls)), {k: float(np.mean(v)) for k, v in phases.items()},
                      markers, rate))
     if comm.rank == 0:
         n = args.resolution
-        print(f"{scene}, {n}^{args.dim} uniform leaf grid, {comm.size} rank(s), "
+        print(f"{scene}, {n}^{args.dim} leaf cells, {comm.size} rank(s), "
               f"mean of {args.steps} steps after 2 warm-up steps")
         print("| method | s/step (levelset stage) | markers | markers advected /s/rank | phases s |")
         print("|---|---|---|---|---|")

@@ -112,7 +112,7 @@ def test_levels_zero_is_the_uniform_grid_and_plain_method_is_unchanged(tmp_path)
     assert np.array_equal(a["markers"]["positions"], b["markers"]["positions"])
     # the plain method has no markers and still runs (its own whole-run tests: test_runs.py)
     run_hybrid([*base, "--set", "levelset.method=plain", "--output", tmp_path / "p"])
-    proc = run_hybrid([*base, "--set", "grid.levels=2", "--output", tmp_path / "c"], check=False)
+    proc = run_hybrid([*base, "--set", "grid.levels=8", "--output", tmp_path / "c"], check=False)
     assert proc.returncode == 2 and "grid.levels" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
 

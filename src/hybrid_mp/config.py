@@ -120,9 +120,9 @@ def base_schema():
         "grid": {
             "resolution": Param(64, "int", "cells along the domain's largest side (cubic cells)",
                                 low=4, high=8192),
-            "levels": Param(0, "int", "refinement levels of the level-set mask (leaf cell = "
-                            "cell / 2^levels); only 0, the uniform grid, is implemented",
-                            low=0, high=0),
+            "levels": Param(0, "int", "refinement levels of the level-set mask: the level set "
+                            "and its markers live on leaf cells of cell / 2^levels near the "
+                            "interface (0: the uniform grid)", low=0, high=7),
         },
         "boundary": boundary,
         "flow": {

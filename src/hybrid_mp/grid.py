@@ -66,9 +66,12 @@ class Grid:
 
     `resolution` is the number of cells along the largest side. `periodic` is one flag per axis.
     `ghost` is the ghost width of the advection DMDAs (it bounds the CFL number of a back-trace).
+    `ownership_ranges` (optional, cells per rank along each axis) fixes the partition, as
+    `refined` does for a leaf grid; by default PETSc chooses it.
     """
 
-    def __init__(self, size, resolution, origin=None, periodic=None, ghost=3, proc_sizes=None):
+    def __init__(self, size, resolution, origin=None, periodic=None, ghost=3, proc_sizes=None,
+                 ownership_ranges=None):
         PETSc = petsc()
         self.dim = dim = len(size)
         if dim not in (2, 3):
@@ -93,8 +96,10 @@ class Grid:
         cell_da = PETSc.DMDA().create(
             dim=dim, dof=1, sizes=self.n[:dim], proc_sizes=proc_sizes,
             boundary_type=self._boundary, stencil_type="box", stencil_width=self.ghost,
-            comm=PETSc.COMM_WORLD,
+            ownership_ranges=ownership_ranges, comm=PETSc.COMM_WORLD,
         )
+        self.resolution = int(resolution)
+        self.levels = 0  # refinement levels below the base grid this grid is (see refined())
         self.proc_sizes = tuple(cell_da.getProcSizes())
         self.ranges = [np.asarray(r, dtype=PETSc.IntType) for r in cell_da.getOwnershipRanges()]
         for d in range(dim):
@@ -143,6 +148,21 @@ class Grid:
             )
             self._star = self._layout(da, (0.5,) * self.dim)
         return self._star
+
+    def refined(self, levels):
+        """The leaf grid `levels` refinement levels below this one: the same box with cells
+        h / 2^levels, the same partition scaled by 2^levels and the ghost width scaled too, so
+        a rank's base and leaf ghosted blocks cover the same region of space (a leaf ghosted
+        block is exactly 2^levels times the base block per axis). levels = 0 returns self."""
+        levels = int(levels)
+        if levels == 0:
+            return self
+        f = 1 << levels
+        leaf = Grid(self.size, self.resolution * f, origin=self.origin, periodic=self.periodic,
+                    ghost=self.ghost * f, proc_sizes=self.proc_sizes,
+                    ownership_ranges=[r * f for r in self.ranges[: self.dim]])
+        leaf.levels = levels
+        return leaf
 
     # -- coordinates -----------------------------------------------------------------------
     def coordinates(self, layout, ghosted=True):

@@ -5,7 +5,17 @@ configured scheme, adds the water of an inflow patch (a short cylinder of water 
 patch while the inflow runs) and, every `levelset.reinit_every` steps, reinitialises phi by
 fast sweeping.
 Reports the volume (area in 2D) of phi <= 0 relative to the initial one.
+
+Refinement (grid.levels = L > 0, `hybrid_mp.refinement`): the level set lives on the leaf grid
+(cells h / 2^L) as state field `phi_leaf`; `phi` stays the base-grid field (phi_leaf's value at
+the base cell centres) for the other stages, probes and the output. Each step rebuilds the
+mask of refined base cells from phi_leaf first, advects phi_leaf in the base velocity
+prolonged to the leaf faces, reinitialises it, clamps it outside the mask to +-cap with its
+sign and restricts it to `phi`; output `refinement` is the mask. With L = 0 the leaf grid is
+the base grid, `phi` is the level set and none of this runs (bit-identical to before).
 """
+
+import math
 
 import numpy as np
 
@@ -49,50 +59,104 @@ class LevelSet(Stage):
         self.reinit_every = config["levelset"]["reinit_every"]
         band = config["levelset"]["reinit_band"]
         self.band = band if band > 0 else None
+        self.levels = config["grid"]["levels"]
+        self.refinement = None
         self._figures = {}
 
+    # Mask band: base cells with |phi_leaf| below this many leaf cells somewhere inside.
+    MASK_BAND = 3.0
+
+    def _grids(self, state):
+        """self.grid: the grid the level set lives on (the leaf grid; the base grid at L = 0),
+        self.phi_key: its state field ("phi_leaf", or "phi" at L = 0)."""
+        if self.levels == 0:
+            self.grid, self.phi_key = state.grid, "phi"
+            return
+        if self.refinement is None:
+            from hybrid_mp.refinement import Refinement
+
+            cfl = self.config["time"]["cfl"]
+            self.refinement = Refinement(state.grid, self.levels, band=self.MASK_BAND,
+                                         dilate=max(1, math.ceil(cfl)), cap=self.band)
+            self.grid, self.phi_key = self.refinement.leaf, "phi_leaf"
+            self.leaf_velocity = self.grid.new_velocity("velocity_leaf")
+
+    def leaf_velocity_of(self, state):
+        """The velocity the level set is advected in: the base velocity, prolonged to the
+        leaf faces with L > 0."""
+        if self.refinement is None:
+            return state.velocity
+        self.refinement.prolong(state.velocity, self.leaf_velocity)
+        return self.leaf_velocity
+
+    def _start_step(self, state):
+        """L > 0: rebuild the mask from the current phi_leaf (collective)."""
+        if self.refinement is not None:
+            self.refinement.update(state.fields[self.phi_key])
+
+    def _finish_step(self, state):
+        """L > 0: clamp phi_leaf outside the mask and restrict it to the base `phi`."""
+        if self.refinement is not None:
+            phi = state.fields[self.phi_key]
+            self.refinement.clamp(phi)
+            self.refinement.restrict(phi, state.fields["phi"])
+
     def setup(self, state, restart=False):
-        grid = state.grid
+        self._grids(state)
+        grid = self.grid
         self.advector = Advector(grid, self.config["advection"]["scheme"],
                                  self.config["advection"]["limiter"])
         self.reinit = Reinitializer(grid, band=self.band)
-        state.fields["phi"] = phi = grid.new_field("phi")
+        state.fields[self.phi_key] = phi = grid.new_field(self.phi_key)
+        if self.refinement is not None:
+            state.fields["phi"] = state.grid.new_field("phi")
         if not restart:
             X, Y, Z = grid.coordinates(grid.cells)
             phi.data[...] = initial_phi(self.config, X, Y, Z)
             phi.update_ghosts()
             self.reinit.reinitialize(phi)
+            if self.refinement is not None:
+                self._start_step(state)
+                self._finish_step(state)
             state.meta["initial_volume"] = water_volume(phi)
         self._figures = self._measure(state)
 
     def step(self, state, dt):
-        phi = state.fields["phi"]
-        self.advector.advect_scalar(phi, state.velocity, dt)
+        phi = state.fields[self.phi_key]
+        self._start_step(state)
+        self.advector.advect_scalar(phi, self.leaf_velocity_of(state), dt)
         self._add_inflow_water(state, state.time + dt)
         reinit = self.reinit_every and (state.step + 1) % self.reinit_every == 0
         if reinit:
             # Advected phi is near a distance; rescaling its interface cells every step
             # would drift the interface (see reinit.py), so they keep their values.
             self.reinit.reinitialize(phi, keep_interface=True)
+        self._finish_step(state)
         self._figures = self._measure(state)
         self._figures["reinit"] = int(bool(reinit))
 
     def _add_inflow_water(self, state, t):
-        g, phi = state.grid, state.fields["phi"]
+        g, phi = self.grid, state.fields[self.phi_key]
         X = g.coordinates(g.cells)
-        water = inflow_phi(self.config, g, X, t)
+        water = inflow_phi(self.config, state.grid, X, t)
         if water is not None:
             np.minimum(phi.data, water, out=phi.data)
         return water is not None
 
     def _measure(self, state):
-        vol = water_volume(state.fields["phi"])
+        vol = water_volume(state.fields[self.phi_key])
         v0 = state.meta.get("initial_volume", vol)
-        return {"volume": vol, "volume_ratio": vol / v0 if v0 else float("nan"),
-                "limited_fraction": self.advector.stats.get("limited_fraction", 0.0)}
+        fig = {"volume": vol, "volume_ratio": vol / v0 if v0 else float("nan"),
+               "limited_fraction": self.advector.stats.get("limited_fraction", 0.0)}
+        if self.refinement is not None:
+            fig["refined_cells"] = state.grid.comm.allreduce(self.refinement.active_cells)
+        return fig
 
     def figures(self):
         return dict(self._figures)
 
     def cell_outputs(self, state):
-        return {"phi": state.fields["phi"].owned}
+        out = {"phi": state.fields["phi"].owned}
+        if self.refinement is not None:
+            out["refinement"] = self.refinement.cell_output()
+        return out

@@ -1,7 +1,10 @@
 """Two-phase incompressible Navier-Stokes on the MAC grid (the seed's section 3.1).
 
 Reads `phi` (already advanced to the new time by the level-set stage); writes `velocity` and
-`pressure`. One step of Chorin's splitting:
+`pressure`. With grid.levels > 0 the level set lives on the leaf grid (`phi_leaf`, see
+refinement.py): the water fraction of the base cells (density, viscosity, surface-tension
+force) and the ghost-fluid face coefficients come from phi_leaf, the curvature from the base
+`phi` (phi_leaf's value at the base cell centres). One step of Chorin's splitting:
 
 1. advect the velocity by itself (BFECC or the configured scheme);
 2. gravity, u += dt g on every face that is not a wall;
@@ -146,10 +149,16 @@ class TwoPhaseFlow(Stage):
         g = state.grid
         vel, phi = state.velocity, state.fields["phi"]
         self.advector.advect_velocity(vel, dt)
-        hw = heaviside_water(phi.data, g.h)
+        hw = self._water(state)
         self._add_gravity(g, vel, dt)
         self._add_viscosity(g, vel, hw, dt)
-        beta = face_coefficients(g, phi, self.rho_w, self.rho_a, self.density)
+        leaf = state.fields.get("phi_leaf")
+        if leaf is not None and self.density == "ghost-fluid":
+            from hybrid_mp import refinement
+
+            beta = refinement.face_coefficients(g, leaf, self.rho_w, self.rho_a)
+        else:
+            beta = face_coefficients(g, phi, self.rho_w, self.rho_a, self.density)
         self._add_surface_tension(g, vel, phi, hw, beta, dt)
         self._set_inflow(g, vel, state.time + dt)
         stats = self.projection.project(vel, beta, dt)
@@ -157,6 +166,17 @@ class TwoPhaseFlow(Stage):
                                                "solve_s")}
         self._figures["kinetic_energy"] = self._kinetic_energy(g, vel, hw)
         self._figures["dt_limit"] = self.limit
+
+    @staticmethod
+    def _water(state):
+        """The smeared water indicator on the base cells (ghosted): H(-phi), or with a leaf
+        level set the water fraction of each base cell from phi_leaf."""
+        leaf = state.fields.get("phi_leaf")
+        if leaf is None:
+            return heaviside_water(state.fields["phi"].data, state.grid.h)
+        from hybrid_mp import refinement
+
+        return refinement.water_fraction(state.grid, leaf)
 
     def _add_gravity(self, g, vel, dt):
         for d in range(g.dim):
@@ -237,7 +257,7 @@ class TwoPhaseFlow(Stage):
 
     def cell_outputs(self, state):
         g = state.grid
-        hw = heaviside_water(state.fields["phi"].data, g.h)[g.cells.owned]
+        hw = self._water(state)[g.cells.owned]
         return {"velocity": state.velocity.cell_centered(),
                 "pressure": self.projection.pressure.owned,
                 "density": self.rho_a + (self.rho_w - self.rho_a) * hw}

@@ -2,7 +2,9 @@
 levelset.method = "particle" (the default).
 
 Reads `velocity`; writes `phi` (as the plain level set, `levelset.LevelSet`) and the marker
-particles. Markers are a `particles.Particles` set named "markers" with attributes
+particles. With grid.levels > 0 phi, the markers' band, radii and seeding are on the leaf grid
+(state field `phi_leaf`, see levelset.py and refinement.py); the marker containers use the
+base grid (same partition) and are advected in the base velocity. Markers are a `particles.Particles` set named "markers" with attributes
 `sign` (int8: +1 air, -1 water) and `radius`. Per step, in Enright's order:
 
 1. advect phi (the configured advection scheme) and the markers (midpoint RK2 in the MAC
@@ -88,13 +90,17 @@ class ParticleLevelSet(LevelSet):
 
     # -- setup / restart -------------------------------------------------------------------
     def setup(self, state, restart=False):
-        g = state.grid
+        self._grids(state)
+        g = self.grid  # the leaf grid (the base grid at grid.levels = 0)
         self.target = markers_per_cell(self.config, g.dim)
         self.rmin, self.rmax = self.rmin_cells * g.h, self.rmax_cells * g.h
         self.escape = self.config["levelset"]["escape_cells"] * g.h
-        self.markers = Particles(g, {"sign": 1, "radius": 1}, {"sign": np.int8}, name="markers",
-                                 out_of_domain="remove")
-        self.escaped = Particles(g, ESCAPED_ATTRIBUTES, name="escaped", out_of_domain="clamp")
+        # The containers live on the base grid (same partition as the leaf grid): markers
+        # migrate by it and are advected in the base MAC velocity directly.
+        self.markers = Particles(state.grid, {"sign": 1, "radius": 1}, {"sign": np.int8},
+                                 name="markers", out_of_domain="remove")
+        self.escaped = Particles(state.grid, ESCAPED_ATTRIBUTES, name="escaped",
+                                 out_of_domain="clamp")
         self._geometry(g)
         self._counts = dict.fromkeys(("corrected", "escaped_air", "escaped_water", "seeded",
                                       "deleted", "markers", "band_cells"), 0)
@@ -135,17 +141,18 @@ class ParticleLevelSet(LevelSet):
 
     # -- one step --------------------------------------------------------------------------
     def step(self, state, dt):
-        g, phi, vel = state.grid, state.fields["phi"], state.velocity
+        g, phi, vel = self.grid, state.fields[self.phi_key], state.velocity
         t_new = state.time + dt
         clock = _Clock()
-        self.advector.advect_scalar(phi, vel, dt)
+        self._start_step(state)
+        self.advector.advect_scalar(phi, self.leaf_velocity_of(state), dt)
         clock("advect_phi")
         self.markers.advect(vel, dt)
         self.markers.migrate()
         clock("advect_markers")
         if self._add_inflow_water(state, t_new):
             phi.update_ghosts()
-            self._drop_air_in_inflow(g, t_new)
+            self._drop_air_in_inflow(state.grid, t_new)
         ghosts = self.markers.ghosts(2.0 * g.h)
         corrected = self._correct(phi, ghosts)
         clock("correct")
@@ -165,6 +172,7 @@ class ParticleLevelSet(LevelSet):
             self._counts["band_cells"] = K.band_cells(phi.data, self.own, self.seed_band * g.h,
                                                       self.mask)
         clock("reseed")
+        self._finish_step(state)
         self.timings = clock.seconds
         state.meta["pls_next_id"] = self.markers.next_id
         self._counts.update(corrected=corrected, escaped_air=n_air, escaped_water=n_water,
@@ -188,7 +196,7 @@ class ParticleLevelSet(LevelSet):
 
     def _hand_over(self, state, vel, t):
         """Take out markers still escaped; adjust the radii of the others. Collective."""
-        m, phi = self.markers, state.fields["phi"]
+        m, phi = self.markers, state.fields[self.phi_key]
         flags = np.zeros(m.count, dtype=np.int8)
         radius = m["radius"]
         n_air, n_water = K.classify(phi.data, self.org, phi.grid.h, m.positions, m["sign"], radius,
@@ -236,7 +244,7 @@ class ParticleLevelSet(LevelSet):
 
     def _reseed(self, state, step):
         """Delete markers outside the band or beyond the per-cell count; fill band cells."""
-        g, phi, m = state.grid, state.fields["phi"], self.markers
+        g, phi, m = self.grid, state.fields[self.phi_key], self.markers
         band = self.seed_band * g.h
         self._counts["band_cells"] = K.band_cells(phi.data, self.own, band, self.mask)
         counts = np.zeros(self.mask.shape, dtype=np.int64)
@@ -279,7 +287,8 @@ class ParticleLevelSet(LevelSet):
 
     def cell_outputs(self, state):
         out = super().cell_outputs(state)
-        out["refinement"] = self.mask.astype(float)
+        if self.refinement is None:  # the band cells; with grid.levels > 0, the mask
+            out["refinement"] = self.mask.astype(float)
         return out
 
     def particle_outputs(self, state):

@@ -173,28 +173,32 @@ def pls(quick=False):
     """Particle vs plain level set: area/volume of phi <= 0 at the end relative to the start.
 
     zalesak after one revolution, vortex at T = 8, deformation at t = T (the shape returns,
-    so the exact ratio is 1); both advection schemes for zalesak. Base grids coarser than the
-    leaf (grid.levels > 0) are not implemented yet.
+    so the exact ratio is 1); both advection schemes for zalesak. The last rows put the same
+    leaf grid on a base grid two levels coarser (grid.levels = 2: zalesak leaf 100 on base 25,
+    deformation leaf 64 on base 16); goal: within 1.5x of the uniform leaf grid's loss.
     """
     res = {"zalesak": 50 if quick else 100, "vortex": 64 if quick else 128,
            "deformation": 32 if quick else 64}
-    cases = [("zalesak", m, s) for s in ("semi-lagrangian", "bfecc") for m in ("plain", "particle")]
-    cases += [(sc, m, "bfecc") for sc in ("vortex", "deformation") for m in ("plain", "particle")]
+    cases = [("zalesak", m, s, 0) for s in ("semi-lagrangian", "bfecc") for m in ("plain", "particle")]
+    cases += [(sc, m, "bfecc", 0) for sc in ("vortex", "deformation") for m in ("plain", "particle")]
+    cases += [(sc, "particle", "bfecc", 2) for sc in ("zalesak", "deformation")]
     rows = []
-    for scene, method, scheme in cases:
-        sets = [f"grid.resolution={res[scene]}", f"advection.scheme={scheme}",
+    for scene, method, scheme, levels in cases:
+        base = res[scene] >> levels
+        sets = [f"grid.resolution={base}", f"grid.levels={levels}", f"advection.scheme={scheme}",
                 f"levelset.method={method}", "output.frames=1"]
-        outdir = os.path.join("output", "validation", f"pls-{scene}-{res[scene]}-{method}-{scheme}")
+        outdir = os.path.join("output", "validation",
+                              f"pls-{scene}-{res[scene]}-{method}-{scheme}-L{levels}")
         sim, wall = run_case(scene, sets, outdir)
         fig = sim.figures()
-        rows.append((scene, res[scene], method, scheme, sim.state.step, fig["levelset.volume_ratio"],
-                     fig.get("levelset.markers", 0), wall))
+        rows.append((scene, res[scene], base, method, scheme, sim.state.step,
+                     fig["levelset.volume_ratio"], fig.get("levelset.markers", 0), wall))
     if sim.state.grid.comm.rank == 0:
-        print("| scene | leaf cells | method | scheme | steps | final/initial | loss | markers "
-              "| wall s |")
-        print("|---|---|---|---|---|---|---|---|---|")
-        for scene, r, method, scheme, steps, ratio, markers, wall in rows:
-            print(f"| {scene} | {r} | {method} | {scheme} | {steps} | {ratio:.4f} | "
+        print("| scene | leaf cells | base cells | method | scheme | steps | final/initial | loss "
+              "| markers | wall s |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
+        for scene, r, base, method, scheme, steps, ratio, markers, wall in rows:
+            print(f"| {scene} | {r} | {base} | {method} | {scheme} | {steps} | {ratio:.4f} | "
                   f"{100 * (1 - ratio):+.2f}% | {markers} | {wall:.1f} |")
         print("reference: exact ratio 1; plain baselines (docs/validation.md): zalesak 100 "
               "BFECC 2.93% loss, SL 38.2%; deformation 64^3 BFECC about 18.6%")

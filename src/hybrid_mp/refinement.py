@@ -1,0 +1,170 @@
+"""The refinement mask: the project's stand-in for the paper's octree (grid.levels, max 7).
+
+`grid.resolution` is the base grid of velocity and pressure; with `grid.levels = L` the level
+set (and its particle-level-set markers) lives on the LEAF grid `base.refined(L)`: cells of
+h / f, f = 2^L, on the same partition (a rank's base and leaf ghosted blocks cover the same
+region, a leaf block is f times the base block per axis). L = 0 is the uniform grid: the leaf
+grid is the base grid and nothing here is used.
+
+State fields with L > 0 (the design choice):
+- `phi_leaf`: the leaf level set (leaf cells, phi <= 0 water): what the level-set stage
+  advects, reinitialises and corrects with markers; it is checkpointed.
+- `phi`: stays the BASE-grid field every other consumer reads (curvature, probes, output):
+  the restriction of phi_leaf, its multilinear value at the base cell centres (the mean of
+  the 2^d leaf cells around the centre).
+- the base grid's water fraction (density, viscosity) and the projection's face
+  coefficients come from phi_leaf (`water_fraction`, `face_coefficients`).
+
+The mask (`Refinement.update`, rebuilt every step before the level-set work): base cells with
+|phi_leaf| < `band` leaf cells somewhere inside, dilated by `dilate` base cells (>= the CFL
+number, so it never lags the interface in a step). Outside it phi_leaf is only a clamped sign,
++-cap (cap = the reinitialisation band, default 8 leaf cells). It is written to the output as
+`refinement` (1 inside, 0 outside, base cells).
+
+Every method is collective over the grid's communicator only through ghost refreshes (DMDA
+scatters that every rank reaches, with or without interface).
+"""
+
+import numpy as np
+
+from hybrid_mp.kernels import refinement as K
+from hybrid_mp.levelset import heaviside_water
+
+MAX_LEVELS = 7
+
+
+def _blocks(a, f, dim):
+    """View of a (z, y, x) array whose shape is f times a base shape as (z, fz, y, f, x, f)."""
+    fz = f if dim == 3 else 1
+    nz, ny, nx = a.shape
+    return a.reshape(nz // fz, fz, ny // f, f, nx // f, f)
+
+
+class Refinement:
+    """The mask of refined base cells and the transfers between the base and the leaf grid."""
+
+    def __init__(self, base, levels, band=3.0, dilate=1, cap=8.0):
+        self.base, self.levels = base, int(levels)
+        self.leaf = base.refined(self.levels)
+        self.f = 1 << self.levels
+        self.band = float(band) * self.leaf.h
+        self.dilate = max(1, int(dilate))
+        self.cap = (float(cap) if cap else 8.0) * self.leaf.h  # cap: in leaf cells
+        self.field = base.new_field("refinement")  # 1 inside the mask (ghosted, for dilation)
+        self.mask = np.zeros(base.cells.own_shape[::-1], dtype=np.uint8)
+        self.active_cells = 0
+
+    # -- the mask ----------------------------------------------------------------------------
+    def update(self, phi_leaf):
+        """Rebuild the mask from phi_leaf (ghosts valid). Collective (one ghost refresh per
+        dilation layer). Returns the local number of masked base cells."""
+        g, f = self.base, self.f
+        near = _blocks(np.abs(phi_leaf.owned) < self.band, f, g.dim).any(axis=(1, 3, 5))
+        m = self.field
+        m.owned[...] = near
+        for _ in range(self.dilate):
+            m.update_ghosts()
+            a = m.data
+            grown = a.copy()
+            for ax in ((0, 1, 2) if g.dim == 3 else (1, 2)):  # a separable 3-point max filter
+                n = a.shape[ax]
+                lo, hi, mid = [slice(None)] * 3, [slice(None)] * 3, [slice(None)] * 3
+                lo[ax], mid[ax], hi[ax] = slice(0, n - 2), slice(1, n - 1), slice(2, n)
+                src = grown.copy()
+                grown[tuple(mid)] = np.maximum(np.maximum(src[tuple(lo)], src[tuple(hi)]),
+                                               src[tuple(mid)])
+            m.owned[...] = grown[g.cells.owned]
+        m.update_ghosts()
+        self.mask[...] = m.owned > 0.5
+        self.active_cells = int(self.mask.sum())
+        return self.active_cells
+
+    def clamp(self, phi_leaf):
+        """Outside the mask phi_leaf becomes its clamped sign, +-cap; ghosts refreshed."""
+        v = _blocks(phi_leaf.owned, self.f, self.base.dim)
+        out = (self.mask == 0)[:, None, :, None, :, None]
+        v[...] = np.where(out, np.where(v > 0, self.cap, -self.cap), v)
+        phi_leaf.update_ghosts()
+
+    def cell_output(self):
+        return self.mask.astype(float)
+
+    # -- leaf -> base ------------------------------------------------------------------------
+    def restrict(self, phi_leaf, phi_base):
+        """phi_base (owned, then ghosts) = phi_leaf's multilinear value at the base centres."""
+        f, dim = self.f, self.base.dim
+        v = _blocks(phi_leaf.owned, f, dim)
+        c = slice(f // 2 - 1, f // 2 + 1)
+        cz = c if dim == 3 else slice(0, 1)
+        phi_base.owned[...] = v[:, cz, :, c, :, c].mean(axis=(1, 3, 5))
+        phi_base.update_ghosts()
+
+    def water_fraction(self, phi_leaf):
+        return water_fraction(self.base, phi_leaf)
+
+    def face_coefficients(self, phi_leaf, rho_water, rho_air):
+        return face_coefficients(self.base, phi_leaf, rho_water, rho_air)
+
+    # -- base -> leaf ------------------------------------------------------------------------
+    def prolong(self, velocity, leaf_velocity):
+        """Owned leaf faces = multilinear interpolation of the base MAC velocity (ghosts
+        valid); then the leaf ghosts are refreshed with the base components' rules."""
+        for d in range(self.base.dim):
+            src, dst = velocity[d], leaf_velocity[d]
+            dst.bc = src.bc
+            sl, dl = src.layout, dst.layout
+            c = np.array([dl.ghost_start[e] + dl.stagger[e] for e in range(3)], dtype=float)
+            b = np.array([sl.ghost_start[e] + sl.stagger[e] for e in range(3)], dtype=float)
+            if self.base.dim == 2:
+                c[2] = b[2] = 0.0
+            o, n = dl.owned_offset, dl.own_shape
+            own = np.array([o[0], o[0] + n[0], o[1], o[1] + n[1], o[2], o[2] + n[2]],
+                           dtype=np.int64)
+            K.prolong(src.data, dst.data, c, b, float(self.f), own, self._no_mask, 0)
+        leaf_velocity.update_ghosts()
+
+    _no_mask = np.zeros((1, 1, 1), dtype=np.uint8)
+
+
+def _factor(base, phi_leaf):
+    return 1 << phi_leaf.grid.levels
+
+
+def water_fraction(base, phi_leaf):
+    """Ghosted base array: the mean over each base cell's leaf cells of the smeared water
+    indicator H(-phi_leaf) (half-width 1.5 leaf cells): the cell's water fraction."""
+    hw = heaviside_water(phi_leaf.data, phi_leaf.grid.h)
+    return _blocks(hw, _factor(base, phi_leaf), base.dim).mean(axis=(1, 3, 5))
+
+def face_coefficients(base, phi_leaf, rho_water, rho_air):
+    """1/rho on the base faces of every axis from the leaf level set: the water fraction
+    theta of each face's dual cell (half a base cell either side of the face, the face's
+    extent across it), from the leaf cells' smeared H, and beta = 1 / (theta rho_water +
+    (1 - theta) rho_air). The ghost-fluid coefficient of `pressure.face_coefficients` with
+    the leaf's sub-cell fraction in place of the two-sample estimate. Arrays of shape
+    `base.faces[d].array_shape`; the outermost faces of the block reuse their cell."""
+    g, f = base, _factor(base, phi_leaf)
+    hw = heaviside_water(phi_leaf.data, phi_leaf.grid.h)
+    cl = g.cells
+    out = []
+    for d in range(g.dim):
+        ax = 2 - d
+        fl = g.faces[d]
+        pad = [(0, 0)] * 3
+        pad[ax] = (f // 2, f // 2)
+        p = np.pad(hw, pad, mode="edge")  # dual cell a = lower face of cell a
+        shape = list(p.shape)
+        shape[ax] = p.shape[ax] + (f - p.shape[ax] % f) % f
+        if shape[ax] != p.shape[ax]:
+            extra = [(0, 0)] * 3
+            extra[ax] = (0, shape[ax] - p.shape[ax])
+            p = np.pad(p, extra, mode="edge")
+        theta = _blocks(p, f, g.dim).mean(axis=(1, 3, 5))
+        off = fl.ghost_start[d] - cl.ghost_start[d]
+        n = fl.ghost_shape[d]
+        sl = [slice(None)] * 3
+        sl[ax] = slice(off, off + n)
+        theta = theta[tuple(sl)]
+        assert theta.shape == fl.array_shape, (theta.shape, fl.array_shape)
+        out.append(np.ascontiguousarray(1.0 / (theta * rho_water + (1.0 - theta) * rho_air)))
+    return out

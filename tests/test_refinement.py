@@ -1,0 +1,150 @@
+"""Refinement mask (grid.levels > 0): leaf grid, transfers, mask, whole runs on 1 and 2 ranks."""
+
+import numpy as np
+import pytest
+
+from conftest import run_hybrid
+from test_output import arrays, read_xdmf
+
+
+def leaf_checkpoint(outdir, name="phi_leaf"):
+    from hybrid_mp.checkpoint import latest_checkpoint
+    from hybrid_mp.stack import h5py
+
+    with h5py().File(latest_checkpoint(str(outdir)), "r") as f:
+        return f["fields"][name][...]
+
+
+def last_row(outdir):
+    import csv
+
+    with open(outdir / "diagnostics.csv") as f:
+        return list(csv.DictReader(f))[-1]
+
+
+# -- in-process, one rank -----------------------------------------------------------------
+@pytest.mark.parametrize("dim", [2, 3])
+def test_refined_grid_shares_the_partition_and_region(dim):
+    from hybrid_mp.grid import Grid
+
+    g = Grid((1.0,) * (dim - 1) + (0.5,), 8, ghost=3)
+    assert g.refined(0) is g
+    leaf = g.refined(2)
+    assert leaf.h == g.h / 4 and leaf.levels == 2 and leaf.ghost == 12
+    for d in range(dim):
+        assert leaf.n[d] == 4 * g.n[d]
+        assert np.array_equal(leaf.ranges[d], 4 * g.ranges[d])
+        assert leaf.cells.ghost_start[d] == 4 * g.cells.ghost_start[d]
+        assert leaf.cells.ghost_shape[d] == 4 * g.cells.ghost_shape[d]
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_transfers_are_exact_for_linear_fields(dim):
+    from hybrid_mp.grid import Grid
+    from hybrid_mp.refinement import Refinement
+
+    g = Grid((1.0,) * dim, 8, ghost=2)
+    r = Refinement(g, 1)
+    leaf = r.leaf
+    lin = lambda d, X, Y, Z, t: 0.3 + (d + 1) * X - 0.5 * Y + (0.25 * Z if dim == 3 else 0)  # noqa
+    vel, lvel = g.new_velocity(), leaf.new_velocity()
+    vel.set_from(lin, 0.0)
+    r.prolong(vel, lvel)
+    for d in range(dim):
+        X, Y, Z = leaf.coordinates(leaf.faces[d], ghosted=False)
+        inner = [slice(None)] * 3
+        inner[2 - d] = slice(1, -1)  # wall faces: zero normal velocity (the ghost rule)
+        inner = tuple(inner)
+        exact = np.broadcast_to(lin(d, X, Y, Z, 0), lvel[d].owned.shape)
+        assert np.allclose(lvel[d].owned[inner], exact[inner], atol=1e-13)
+    # restriction: the value at the base centres
+    phi_l, phi_b = leaf.new_field("phi_leaf"), g.new_field("phi")
+    X, Y, Z = leaf.coordinates(leaf.cells)
+    phi_l.data[...] = X - 0.4 + 0 * Y + 0 * Z
+    r.restrict(phi_l, phi_b)
+    Xb, Yb, Zb = g.coordinates(g.cells, ghosted=False)
+    assert np.allclose(phi_b.owned, Xb - 0.4 + 0 * Yb + 0 * Zb, atol=1e-14)
+    # water fraction and face coefficients of a plane x = 0.4 (water below): volume fractions
+    hw = r.water_fraction(phi_l)[g.cells.owned]
+    assert np.allclose(hw[..., 1], 1.0) and np.allclose(hw[..., 5], 0.0)
+    assert np.allclose(hw[..., 3], 0.2, atol=0.03)  # cell [0.375, 0.5]: 1/5 of it is water
+    beta = r.face_coefficients(phi_l, 1000.0, 1.0)
+    own = g.faces[0].owned
+    b = beta[0][own]
+    assert np.allclose(b[..., 1], 1e-3) and np.allclose(b[..., 6], 1.0)
+    assert 1e-3 < b[..., 3].min() and b[..., 4].max() < 1.0
+
+
+def test_mask_covers_the_interface_and_clamps_outside():
+    from hybrid_mp.grid import Grid
+    from hybrid_mp.refinement import Refinement
+
+    g = Grid((1.0, 1.0), 16, ghost=2)
+    r = Refinement(g, 2, band=3.0, dilate=1, cap=8.0)
+    leaf = r.leaf
+    phi = leaf.new_field("phi_leaf")
+    X, Y, Z = leaf.coordinates(leaf.cells)
+    phi.data[...] = np.sqrt((X - 0.5) ** 2 + (Y - 0.5) ** 2) - 0.25
+    n = r.update(phi)
+    # about 2 pi r / h = 25 base cells along the circle, a band about 5 cells wide
+    assert 60 < n < 160
+    Xb, Yb, _ = g.coordinates(g.cells, ghosted=False)
+    dist = np.abs(np.sqrt((Xb - 0.5) ** 2 + (Yb - 0.5) ** 2) - 0.25)[0]
+    assert r.mask[0][dist < 0.5 * g.h].all()
+    assert not r.mask[0][dist > 3 * g.h].any()
+    r.clamp(phi)
+    out = np.repeat(np.repeat(r.mask[0] == 0, 4, axis=0), 4, axis=1)
+    assert np.all(np.abs(phi.owned[0][out]) == r.cap)
+    assert np.all(np.abs(phi.owned[0][~out]) <= r.cap + 4 * g.h)
+
+
+# -- whole runs ---------------------------------------------------------------------------
+ZALESAK = ["zalesak", "--frames", "1", "--quiet"]
+
+
+def test_zalesak_on_a_coarse_base_matches_the_uniform_leaf_grid(tmp_path):
+    """Area loss after one revolution with a base grid 1 and 2 levels coarser than the leaf
+    stays within 1.5x of the uniform leaf grid's (plus 0.5% absolute for tiny losses)."""
+    losses = {}
+    for res, levels in ((100, 0), (50, 1), (25, 2)):
+        out = tmp_path / f"z{res}-{levels}"
+        run_hybrid([*ZALESAK, "--set", f"grid.resolution={res}", "--set", f"grid.levels={levels}",
+                    "--output", out])
+        losses[levels] = abs(1.0 - float(last_row(out)["levelset.volume_ratio"]))
+    print("zalesak leaf 100 area loss by levels:", losses)
+    for levels in (1, 2):
+        assert losses[levels] <= 1.5 * losses[0] + 0.005
+
+
+@pytest.mark.mpi
+def test_one_and_two_ranks_agree_with_levels_and_output_has_the_mask(tmp_path):
+    args = [*ZALESAK, "--set", "grid.resolution=32", "--set", "grid.levels=1", "--t-end", "60"]
+    run_hybrid([*args, "--output", tmp_path / "one"])
+    run_hybrid([*args, "--output", tmp_path / "two"], nprocs=2)
+    a, b = leaf_checkpoint(tmp_path / "one"), leaf_checkpoint(tmp_path / "two")
+    assert a.shape == (1, 64, 64)
+    print("max |dphi_leaf| 1 vs 2 ranks:", np.abs(a - b).max())
+    assert np.abs(a - b).max() <= 1e-10
+    series = read_xdmf(tmp_path / "two" / "zalesak.xdmf")
+    img = series[max(series)]["fluid"]
+    assert img.GetDimensions() == (33, 33, 2)  # base nodes
+    mask = arrays(img)["refinement"]
+    assert mask.shape == (32 * 32,) and set(np.unique(mask)) == {0.0, 1.0}
+    assert 0 < mask.sum() < 0.6 * mask.size
+
+
+@pytest.mark.mpi
+def test_rising_bubble_runs_with_levels_on_two_ranks(tmp_path):
+    out = tmp_path / "rb"
+    run_hybrid(["rising-bubble", "--set", "grid.resolution=16", "--set", "grid.levels=1",
+                "--steps", "4", "--quiet", "--output", out], nprocs=2, timeout=240)
+    row = last_row(out)
+    assert int(row["step"]) == 4 and abs(float(row["levelset.volume_ratio"]) - 1) < 0.01
+    assert int(row["levelset.refined_cells"]) > 0
+
+
+def test_levels_out_of_range_is_one_line_error(tmp_path):
+    proc = run_hybrid([*ZALESAK, "--set", "grid.levels=8", "--output", tmp_path / "c"],
+                      check=False)
+    assert proc.returncode == 2 and "grid.levels" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
