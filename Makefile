@@ -3,7 +3,7 @@
 PY := .venv/bin/python
 NP ?= 2
 DEMO_SCENE ?= pour
-DEMO_ARGS ?= --set grid.resolution=40 --t-end 1.0 --frames 20
+DEMO_ARGS ?= --set grid.resolution=32 --t-end 0.6 --frames 12
 # Open MPI refuses to run as root without these; harmless otherwise.
 export OMPI_ALLOW_RUN_AS_ROOT := 1
 export OMPI_ALLOW_RUN_AS_ROOT_CONFIRM := 1
