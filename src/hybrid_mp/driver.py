@@ -147,6 +147,7 @@ def build(config, outdir, restart=None, quiet=False, max_steps=None):
     """A ready-to-run Simulation writing to `outdir`, and the line telling how to open it."""
     from hybrid_mp import schedules as sch
     from hybrid_mp.checkpoint import read_checkpoint
+    from hybrid_mp.probes import make_probes
     from hybrid_mp.schedules import state_fields
     from hybrid_mp.simulation import Simulation, State
     from hybrid_mp.stack import versions
@@ -163,8 +164,7 @@ def build(config, outdir, restart=None, quiet=False, max_steps=None):
         state.time, state.step, first_frame = float(meta["time"]), int(meta["step"]), int(meta["frame"])
         state.meta.update({k[5:]: v for k, v in meta.items() if k.startswith("meta.")})
         for stage in stages:  # stages holding particles take theirs back (collective)
-            if hasattr(stage, "restore"):
-                stage.restore(state, particle_sets)
+            stage.restore(state, particle_sets)
 
     name = config["scene"]["name"] or "run"
     header = "resolved config of this run; " + ", ".join(f"{k} {v}" for k, v in versions().items())
@@ -182,7 +182,5 @@ def build(config, outdir, restart=None, quiet=False, max_steps=None):
         sch.DiagnosticsLog(os.path.join(outdir, "diagnostics.csv"), grid.comm),
         sch.Progress(grid.comm, t_end, out["progress_seconds"], quiet),
     ]
-    from hybrid_mp.probes import make_probes
-
     sim = Simulation(state, stages, schedules, t_end, max_steps, probes=make_probes(config))
     return sim, f"open it with: paraview {os.path.join(outdir, name + '.xdmf')}"

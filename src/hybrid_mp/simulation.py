@@ -39,7 +39,8 @@ class Stage:
     - `step(state, dt)`: advance the fields the stage owns from state.time to state.time + dt.
     - `figures()`: a dict of this step's diagnostics (same keys every step).
     - `cell_outputs(state)`: owned cell arrays to write each frame, by name.
-    - `particle_outputs(state)`: particle sets to write each frame, by name.
+    - `particle_outputs(state)`: particle sets to write each frame, by name (they are also
+      checkpointed); `restore(state, particle_sets)` takes them back on restart (collective).
     """
 
     name = "stage"
@@ -61,6 +62,9 @@ class Stage:
 
     def particle_outputs(self, state):
         return {}
+
+    def restore(self, state, particle_sets):
+        pass
 
 
 class Schedule:
