@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Set up hybrid_mp on Debian 12: Debian's PETSc/MPI/parallel-HDF5 stack plus a venv in .venv.
 # Idempotent: each step is skipped when it is already done, so `make demo` and `make test`
-# can call it every time. See docs/install.md for other systems.
+# can call it every time. For other systems and HPC installs see docs/cluster.md.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
