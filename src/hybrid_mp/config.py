@@ -144,6 +144,8 @@ def base_schema():
                           low=0.0, high=0.1, low_open=True),
             "density": Param("ghost-fluid", "str", "face density across the interface",
                              choices=("ghost-fluid", "harmonic")),
+            "amg_every": Param(1, "int", "rebuild the BoomerAMG hierarchy every N solves "
+                               "(reused in between: fewer setups, more iterations)", low=1),
         },
         "inflow": {
             "face": Param("none", "str", "face with an inflow patch (none: no inflow)",

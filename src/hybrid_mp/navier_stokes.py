@@ -90,6 +90,7 @@ class TwoPhaseFlow(Stage):
         state.fields["velocity"] = g.new_velocity(boundary=self.boundary, prescribed=prescribed)
         self.projection = Projection(g, self.boundary, prefix="pressure_",
                                      rtol=self.config["pressure"]["rtol"],
+                                     amg_every=self.config["pressure"]["amg_every"],
                                      inflow=self._inflow_patch(g))
         state.fields["pressure"] = self.projection.pressure
         self.advector = Advector(g, self.config["advection"]["scheme"],

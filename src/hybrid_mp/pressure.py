@@ -157,9 +157,12 @@ class Projection:
     """Variable-density pressure projection on `grid` with the given `boundary` dict."""
 
     def __init__(self, grid, boundary=None, prefix="pressure_", rtol=1e-8, tuned=True,
-                 inflow=None):
+                 inflow=None, amg_every=1):
         PETSc = petsc()
         self.grid, self.prefix, self.rtol = grid, prefix, float(rtol)
+        # Rebuild the AMG hierarchy every `amg_every` solves; in between it is reused for the
+        # new operator values (fewer setups, a few more iterations, the same answer).
+        self.amg_every, self.solves = int(amg_every), 0
         self.boundary = self._check_boundary(grid, boundary or {})
         self.inflow = self._check_inflow(grid, inflow or {})
         self.closed = "open" not in self.boundary.values()
@@ -422,6 +425,8 @@ class Projection:
         ksp = self.ksp
         self._warm_start()
         try:
+            ksp.getPC().setReusePreconditioner(self.solves % self.amg_every != 0)
+            self.solves += 1
             ksp.setUp()
             # KSPSetUp only sets the PC up on the first call; later calls would rebuild the AMG
             # hierarchy lazily inside KSPSolve (PCApply sees the new matrix values). Do it here
