@@ -63,8 +63,10 @@ class Checkpointing(Schedule):
     def __init__(self, directory, frames, every, config_text):
         self.directory, self.frames, self.every = directory, frames, every
         self.config_text = config_text
-        self.last_frame = frames.frame
         self.path = None
+
+    def start(self, sim):
+        self.last_frame = self.frames.frame  # after FrameOutput.start wrote frame 0
 
     def after_step(self, sim):
         written = self.frames.frame - self.last_frame
