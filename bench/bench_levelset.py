@@ -13,8 +13,9 @@ per second per rank (all markers / ranks / MPI max time of Particles.advect + mi
 
 Refinement: `--levels 0 1 2` runs each method with the LEAF resolution fixed at --resolution
 and the base grid --resolution / 2^L (grid.levels = L), and also prints the refined base
-cells (the mask) and the seconds per step per leaf cell. Steps are sized by the base grid,
-so a coarser base takes fewer, larger steps per unit time.
+cells (the mask) with the leaf cells of the mask and of the widest nested mask (where the
+velocity is prolonged; the first BFECC pass runs on the one below it). Steps are sized by the base grid, so a
+coarser base takes fewer, larger steps per unit time.
 """
 
 import argparse
@@ -72,6 +73,10 @@ def main():
         markers = stage.markers.global_count() if method == "particle" else 0
         rate = float(np.mean(rates)) if rates else 0.0
         refined = sim.figures().get("levelset.refined_cells", "-")
+        if stage.refinement is not None:  # leaf cells: mask / widest mask
+            r = stage.refinement
+            lc = [comm.allreduce(r.leaf_cells(p)) for p in (0, len(r.blocks) - 1)]
+            refined = f"{refined} ({lc[0]} / {lc[1]} leaf cells in mask / widest mask)"
         rows.append((f"{method}, base {base}, levels {levels}, refined {refined}",
                      float(np.mean(walls)), {k: float(np.mean(v)) for k, v in phases.items()},
                      markers, rate))

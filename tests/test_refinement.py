@@ -98,6 +98,69 @@ def test_mask_covers_the_interface_and_clamps_outside():
     assert np.all(np.abs(phi.owned[0][~out]) <= r.cap + 4 * g.h)
 
 
+@pytest.mark.parametrize("dim,levels", [(2, 1), (2, 2), (3, 1), (3, 2)])
+def test_masked_kernels_agree_with_unmasked_on_the_mask(dim, levels):
+    """The prolongation, the three advection schemes and the reinitialisation restricted to
+    the nested masks give the unmasked values on the masked cells (bit for bit) and leave
+    the cells outside the mask untouched."""
+    from hybrid_mp.advection import Advector, ghost_width
+    from hybrid_mp.grid import Grid
+    from hybrid_mp.levelset import water_volume
+    from hybrid_mp.refinement import Refinement
+    from hybrid_mp.reinit import Reinitializer
+
+    g = Grid((1.0,) * dim, 16, ghost=ghost_width(1.0))
+    r = Refinement(g, levels, dilate=1, nested=4)
+    leaf = r.leaf
+    phi = leaf.new_field("phi_leaf")
+    X, Y, Z = leaf.coordinates(leaf.cells)
+    phi.data[...] = np.sqrt((X - 0.4) ** 2 + (Y - 0.45) ** 2
+                            + ((Z - 0.5) ** 2 if dim == 3 else 0)) - 0.2
+    phi.update_ghosts()
+    Reinitializer(leaf, band=8).reinitialize(phi)
+    r.update(phi)
+    r.clamp(phi)
+    vel = g.new_velocity()
+    vel.set_from(lambda d, X, Y, Z, t: (np.sin(3 * Y + 1) + 0.3 * Z) if d == 0
+                 else (0.8 * np.cos(2 * X) if d == 1 else 0.5 * X), 0.0)
+    dt = 1.0 * g.h / vel.max_component()  # CFL 1 on the base grid, as the level-set stage
+    full, part = leaf.new_velocity("full"), leaf.new_velocity("part")
+    r.prolong(vel, full)
+    r.prolong(vel, part, masked=True)
+    fz = r.f if dim == 3 else 1
+
+    def on_leaf(blocks):
+        b = blocks[:-1, :-1, :-1]
+        return np.repeat(np.repeat(np.repeat(b, fz, 0), r.f, 1), r.f, 2).astype(bool)
+
+    for d in range(dim):  # faces of the widest mask (the lower face of each of its cells)
+        cells = on_leaf(r.blocks[-1])[leaf.cells.owned]
+        sl = tuple(slice(0, n) for n in cells.shape)
+        assert np.array_equal(part[d].owned[sl][cells], full[d].owned[sl][cells])
+    inside = on_leaf(r.blocks[0])[leaf.cells.owned]
+    assert 0.05 < inside.mean() < 0.6
+    for scheme, passes in (("semi-lagrangian", 1), ("maccormack", 2), ("bfecc", 3)):
+        a, b = leaf.new_field("a"), leaf.new_field("b")
+        a.data[...] = phi.data
+        b.data[...] = phi.data
+        Advector(leaf, scheme).advect_scalar(a, full, dt)
+        adv = Advector(leaf, scheme)
+        adv.advect_scalar(b, part, dt, active=(r.f, r.blocks[:passes]))
+        assert np.array_equal(b.owned[inside], a.owned[inside]), scheme
+        assert np.array_equal(b.owned[~inside], phi.owned[~inside]), scheme
+        assert adv.stats["points"] == inside.sum() == r.leaf_cells(0)
+        # reinitialisation: outside the mask the unmasked one computes distances that the
+        # clamp then overwrites; on the mask both agree
+        Reinitializer(leaf, band=8).reinitialize(a, keep_interface=True)
+        Reinitializer(leaf, band=8).reinitialize(b, keep_interface=True, active=(r.f, r.blocks[0]))
+        assert np.abs(b.owned[inside] - a.owned[inside]).max() <= 1e-12, scheme
+        r.clamp(a)
+        r.clamp(b)
+        assert np.abs(b.owned - a.owned).max() <= 1e-12, scheme
+    v = water_volume(phi)
+    assert abs(r.water_volume(phi) - v) <= 1e-12 * v
+
+
 # -- whole runs ---------------------------------------------------------------------------
 ZALESAK = ["zalesak", "--frames", "1", "--quiet"]
 

@@ -79,11 +79,25 @@ class Advector:
         self._dim3 = grid.dim == 3
 
     # -- public ------------------------------------------------------------------------------
-    def advect_scalar(self, field, velocity, dt):
-        """Advect `field` (on any layout of this grid, usually grid.cells) in place over dt."""
-        result, counts = self._advect(field, velocity, dt, 0)
+    def advect_scalar(self, field, velocity, dt, active=None):
+        """Advect `field` (on any layout of this grid, usually grid.cells) in place over dt.
+
+        active (optional, the refinement mask): (fa, masks), masks a list of uint8 arrays
+        indexed by [k // fa, j // fa, i // fa] of the field's local (ghosted) indices (see
+        `kernels.advect`). Only the points of blocks active in masks[0] get new values (the
+        others keep theirs); the scheme's earlier passes run on the wider masks[1], masks[2]
+        (each the previous one dilated by the blocks a back-trace plus its stencil can reach),
+        so every value the last pass reads was computed and the result on masks[0] is
+        bit-identical to the unmasked one. Semi-Lagrangian needs 1 mask, MacCormack 2,
+        BFECC 3. None (default): every point, as before.
+        """
+        result, counts = self._advect(field, velocity, dt, 0, active)
         self._finish(counts, velocity, dt)
-        field.owned[...] = result.owned
+        if active is None:
+            field.owned[...] = result.owned
+        else:
+            g = self._geom(field.layout)
+            K.copy_active(result.data, field.data, g.own, active[1][0], active[0])
         field.update_ghosts()
 
     def advect_velocity(self, velocity, dt):
@@ -118,7 +132,9 @@ class Advector:
             t.bc = field.bc  # ghosts are mirrored with the advected field's own rule
         return pair
 
-    def _advect(self, field, velocity, dt, slot):
+    _no_mask = np.zeros((1, 1, 1), dtype=np.uint8)
+
+    def _advect(self, field, velocity, dt, slot, active=None):
         """Run the scheme on `field`; returns (result Field with owned values, counts)."""
         g = self._geom(field.layout)
         a, b = self._scratch(field, slot)
@@ -126,23 +142,34 @@ class Advector:
         s = float(dt) / self.grid.h
         q = field.data
         args = (g.dv, g.lo, g.hi, g.own, self._dim3)
+        passes = {"semi-lagrangian": 1, "maccormack": 2, "bfecc": 3}[self.scheme]
+        if active is None:
+            fa, m = 0, [self._no_mask] * passes
+            points = g.points
+        else:
+            fa, m = int(active[0]), list(active[1])
+            if len(m) < passes:
+                raise UsageError(f"advection {self.scheme!r} needs {passes} nested masks, got {len(m)}")
+            points = K.count_active(g.own, m[0], fa)
         outside = limited = 0
         if self.scheme == "semi-lagrangian":
-            outside += K.sl_pass(q, a.data, u, v, w, s, *args, q, 1.0, 0.0)
+            outside += K.sl_pass(q, a.data, u, v, w, s, *args, q, 1.0, 0.0, m[0], fa)
         elif self.scheme == "bfecc":
-            outside += K.sl_pass(q, a.data, u, v, w, s, *args, q, 1.0, 0.0)  # q_hat -> a
+            outside += K.sl_pass(q, a.data, u, v, w, s, *args, q, 1.0, 0.0, m[2], fa)  # q_hat -> a
             a.update_ghosts()
-            outside += K.sl_pass(a.data, b.data, u, v, w, -s, *args, q, -0.5, 1.5)  # q_corr -> b
+            outside += K.sl_pass(a.data, b.data, u, v, w, -s, *args, q, -0.5, 1.5, m[1],
+                                 fa)  # q_corr -> b
             b.update_ghosts()
-            o, n = K.limited_pass(b.data, a.data, u, v, w, s, *args, q, a.data, self.limiter)
+            o, n = K.limited_pass(b.data, a.data, u, v, w, s, *args, q, a.data, self.limiter,
+                                  m[0], fa)
             outside, limited = outside + o, n
         else:  # maccormack
-            outside += K.sl_pass(q, a.data, u, v, w, s, *args, q, 1.0, 0.0)  # q_hat -> a
+            outside += K.sl_pass(q, a.data, u, v, w, s, *args, q, 1.0, 0.0, m[1], fa)  # q_hat -> a
             a.update_ghosts()
-            o, n = K.maccormack_pass(a.data, b.data, u, v, w, s, *args, q, self.limiter)
+            o, n = K.maccormack_pass(a.data, b.data, u, v, w, s, *args, q, self.limiter, m[0], fa)
             outside, limited = outside + o, n
             a = b
-        return a, np.array([outside, limited, g.points], dtype=np.int64)
+        return a, np.array([outside, limited, points], dtype=np.int64)
 
     def _finish(self, counts, velocity, dt):
         """Sum the counts over the ranks; every rank raises together if a trace left a block."""

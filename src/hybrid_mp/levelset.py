@@ -13,6 +13,9 @@ mask of refined base cells from phi_leaf first, advects phi_leaf in the base vel
 prolonged to the leaf faces, reinitialises it, clamps it outside the mask to +-cap with its
 sign and restricts it to `phi`; output `refinement` is the mask. With L = 0 the leaf grid is
 the base grid, `phi` is the level set and none of this runs (bit-identical to before).
+The advection (and the prolongation it reads) and the reinitialisation only visit the leaf
+cells of masked base cells (`LevelSet.MASKED`; the nested masks of `refinement.Refinement`),
+so their cost follows the interface, not the leaf grid.
 """
 
 import math
@@ -65,6 +68,10 @@ class LevelSet(Stage):
 
     # Mask band: base cells with |phi_leaf| below this many leaf cells somewhere inside.
     MASK_BAND = 3.0
+    # With L > 0: advect, prolong and reinitialise on the masked base cells only (False: the
+    # whole leaf grid, as before the mask-restricted kernels; kept for comparisons).
+    MASKED = True
+    PASSES = {"semi-lagrangian": 1, "maccormack": 2, "bfecc": 3}
 
     def _grids(self, state):
         """self.grid: the grid the level set lives on (the leaf grid; the base grid at L = 0),
@@ -76,8 +83,10 @@ class LevelSet(Stage):
             from hybrid_mp.refinement import Refinement
 
             cfl = self.config["time"]["cfl"]
+            passes = self.PASSES[self.config["advection"]["scheme"]]
             self.refinement = Refinement(state.grid, self.levels, band=self.MASK_BAND,
-                                         dilate=max(1, math.ceil(cfl)), cap=self.band)
+                                         dilate=max(1, math.ceil(cfl)), cap=self.band,
+                                         nested=passes + 1)
             self.grid, self.phi_key = self.refinement.leaf, "phi_leaf"
             self.leaf_velocity = self.grid.new_velocity("velocity_leaf")
 
@@ -86,8 +95,24 @@ class LevelSet(Stage):
         leaf faces with L > 0."""
         if self.refinement is None:
             return state.velocity
-        self.refinement.prolong(state.velocity, self.leaf_velocity)
+        self.refinement.prolong(state.velocity, self.leaf_velocity, masked=self.MASKED)
         return self.leaf_velocity
+
+    def advect_phi(self, state, phi, dt):
+        """Advect the level set (on the masked base cells with L > 0 and MASKED)."""
+        vel = self.leaf_velocity_of(state)
+        active = None
+        if self.refinement is not None and self.MASKED:
+            r = self.refinement
+            active = (r.f, r.blocks[: self.PASSES[self.advector.scheme]])
+        self.advector.advect_scalar(phi, vel, dt, active=active)
+
+    def reinit_phi(self, phi):
+        """Reinitialise, keeping interface values (on the masked base cells with L > 0)."""
+        active = None
+        if self.refinement is not None and self.MASKED:
+            active = (self.refinement.f, self.refinement.blocks[0])
+        self.reinit.reinitialize(phi, keep_interface=True, active=active)
 
     def _start_step(self, state):
         """L > 0: rebuild the mask from the current phi_leaf (collective)."""
@@ -118,19 +143,19 @@ class LevelSet(Stage):
             if self.refinement is not None:
                 self._start_step(state)
                 self._finish_step(state)
-            state.meta["initial_volume"] = water_volume(phi)
+            state.meta["initial_volume"] = self._volume(phi)
         self._figures = self._measure(state)
 
     def step(self, state, dt):
         phi = state.fields[self.phi_key]
         self._start_step(state)
-        self.advector.advect_scalar(phi, self.leaf_velocity_of(state), dt)
+        self.advect_phi(state, phi, dt)
         self._add_inflow_water(state, state.time + dt)
         reinit = self.reinit_every and (state.step + 1) % self.reinit_every == 0
         if reinit:
             # Advected phi is near a distance; rescaling its interface cells every step
             # would drift the interface (see reinit.py), so they keep their values.
-            self.reinit.reinitialize(phi, keep_interface=True)
+            self.reinit_phi(phi)
         self._finish_step(state)
         self._figures = self._measure(state)
         self._figures["reinit"] = int(bool(reinit))
@@ -143,8 +168,13 @@ class LevelSet(Stage):
             np.minimum(phi.data, water, out=phi.data)
         return water is not None
 
+    def _volume(self, phi):
+        if self.refinement is not None:
+            return self.refinement.water_volume(phi)
+        return water_volume(phi)
+
     def _measure(self, state):
-        vol = water_volume(state.fields[self.phi_key])
+        vol = self._volume(state.fields[self.phi_key])
         v0 = state.meta.get("initial_volume", vol)
         fig = {"volume": vol, "volume_ratio": vol / v0 if v0 else float("nan"),
                "limited_fraction": self.advector.stats.get("limited_fraction", 0.0)}

@@ -145,7 +145,7 @@ class ParticleLevelSet(LevelSet):
         t_new = state.time + dt
         clock = _Clock()
         self._start_step(state)
-        self.advector.advect_scalar(phi, self.leaf_velocity_of(state), dt)
+        self.advect_phi(state, phi, dt)
         clock("advect_phi")
         self.markers.advect(vel, dt)
         self.markers.migrate()
@@ -158,7 +158,7 @@ class ParticleLevelSet(LevelSet):
         clock("correct")
         reinit = self.reinit_every and (state.step + 1) % self.reinit_every == 0
         if reinit:
-            self.reinit.reinitialize(phi, keep_interface=True)
+            self.reinit_phi(phi)
             clock("reinit")
             corrected += self._correct(phi, ghosts)
             clock("correct")

@@ -21,6 +21,19 @@ number, so it never lags the interface in a step). Outside it phi_leaf is only a
 +-cap (cap = the reinitialisation band, default 8 leaf cells). It is written to the output as
 `refinement` (1 inside, 0 outside, base cells).
 
+Mask-restricted work (`blocks`, `nested`): the level-set kernels visit only the leaf cells of
+active base cells (blocks of 2^(L d) leaf cells). `update` also builds the nested masks
+`blocks[p]`, p = 0 .. nested - 1: blocks[0] is the mask, blocks[p] the mask dilated by
+p * `reach` base cells (reach = dilate + 1: the base cells a back-trace of CFL <= dilate plus
+its interpolation stencil can cross). They are uint8 arrays on the base cells of the ghosted
+block plus one upper layer per axis (for the upper wall faces), indexed by a leaf array's
+local index // 2^L (`kernels.advect`, `kernels.sweeping`, `kernels.refinement`). A scheme's
+last pass runs on blocks[0], each earlier pass on the next wider mask, and the velocity is
+prolonged on the widest, so every value a pass reads was computed by the pass before: on the
+mask the result is bit-identical to the unmasked computation of the same input. Outside the
+mask phi_leaf is never written by the advection or the reinitialisation (it keeps its clamped
+sign value).
+
 Every method is collective over the grid's communicator only through ghost refreshes (DMDA
 scatters that every rank reaches, with or without interface).
 """
@@ -43,8 +56,9 @@ def _blocks(a, f, dim):
 class Refinement:
     """The mask of refined base cells and the transfers between the base and the leaf grid."""
 
-    def __init__(self, base, levels, band=3.0, dilate=1, cap=8.0):
+    def __init__(self, base, levels, band=3.0, dilate=1, cap=8.0, nested=1):
         self.base, self.levels = base, int(levels)
+        self.nested = max(1, int(nested))
         self.leaf = base.refined(self.levels)
         self.f = 1 << self.levels
         self.band = float(band) * self.leaf.h
@@ -52,6 +66,12 @@ class Refinement:
         self.cap = (float(cap) if cap else 8.0) * self.leaf.h  # cap: in leaf cells
         self.field = base.new_field("refinement")  # 1 inside the mask (ghosted, for dilation)
         self.mask = np.zeros(base.cells.own_shape[::-1], dtype=np.uint8)
+        self.reach = self.dilate + 1
+        self._near = np.zeros_like(self.mask)
+        self._off = np.array(self.leaf.cells.owned_offset, dtype=np.int64)
+        self._n = np.array(self.leaf.cells.own_shape, dtype=np.int64)
+        self._fz = self.f if base.dim == 3 else 1
+        self.blocks = []
         self.active_cells = 0
 
     # -- the mask ----------------------------------------------------------------------------
@@ -59,9 +79,9 @@ class Refinement:
         """Rebuild the mask from phi_leaf (ghosts valid). Collective (one ghost refresh per
         dilation layer). Returns the local number of masked base cells."""
         g, f = self.base, self.f
-        near = _blocks(np.abs(phi_leaf.owned) < self.band, f, g.dim).any(axis=(1, 3, 5))
+        K.near_blocks(phi_leaf.data, self._off, f, self._fz, self.band, self._near)
         m = self.field
-        m.owned[...] = near
+        m.owned[...] = self._near
         for _ in range(self.dilate):
             m.update_ghosts()
             a = m.data
@@ -77,14 +97,53 @@ class Refinement:
         m.update_ghosts()
         self.mask[...] = m.owned > 0.5
         self.active_cells = int(self.mask.sum())
+        self.blocks = [self._block_array(m.data)]
+        for _ in range(1, self.nested):
+            self.blocks.append(self._block_array(self._dilated(m, self.reach)))
         return self.active_cells
+
+    def _dilated(self, m, layers):
+        """m (ghosts valid) dilated by `layers` base cells, as its ghosted data (ghosts valid);
+        up to `ghost` layers per ghost refresh (collective)."""
+        g = self.base
+        axes = (0, 1, 2) if g.dim == 3 else (1, 2)
+        while layers > 0:
+            t = min(layers, max(1, g.ghost))
+            a = m.data > 0.5
+            for _ in range(t):
+                for ax in axes:  # a separable 3-point max filter (boolean or)
+                    n = a.shape[ax]
+                    lo, hi, mid = [slice(None)] * 3, [slice(None)] * 3, [slice(None)] * 3
+                    lo[ax], mid[ax], hi[ax] = slice(0, n - 2), slice(1, n - 1), slice(2, n)
+                    grown = a.copy()
+                    grown[tuple(mid)] |= a[tuple(lo)]
+                    grown[tuple(mid)] |= a[tuple(hi)]
+                    a = grown
+            m.owned[...] = a[g.cells.owned]
+            m.update_ghosts()
+            layers -= t
+        return m.data
+
+    def _block_array(self, data):
+        """uint8 activity of the ghosted base cells plus one upper layer per axis."""
+        a = np.pad(data > 0.5, [(0, 1)] * 3, mode="edge")
+        return np.ascontiguousarray(a.astype(np.uint8))
+
+    def leaf_cells(self, p=0):
+        """Local number of leaf cells in the owned blocks of blocks[p]."""
+        own = self.base.cells.owned
+        return int(self.blocks[p][:-1, :-1, :-1][own].sum()) * self.f ** self.base.dim
 
     def clamp(self, phi_leaf):
         """Outside the mask phi_leaf becomes its clamped sign, +-cap; ghosts refreshed."""
-        v = _blocks(phi_leaf.owned, self.f, self.base.dim)
-        out = (self.mask == 0)[:, None, :, None, :, None]
-        v[...] = np.where(out, np.where(v > 0, self.cap, -self.cap), v)
+        K.clamp_outside(phi_leaf.data, self._off, self.f, self._fz, self.mask, self.cap)
         phi_leaf.update_ghosts()
+
+    def water_volume(self, phi_leaf):
+        """Global volume of phi_leaf <= 0 (`levelset.water_volume`; H taken as exactly 1 / 0
+        beyond its half-width, a difference below 1e-16 per cell). Collective."""
+        local = K.water_sum(phi_leaf.data, self._off, self._n, self.leaf.h)
+        return self.base.comm.allreduce(local) * self.leaf.cell_volume
 
     def cell_output(self):
         return self.mask.astype(float)
@@ -106,9 +165,15 @@ class Refinement:
         return face_coefficients(self.base, phi_leaf, rho_water, rho_air)
 
     # -- base -> leaf ------------------------------------------------------------------------
-    def prolong(self, velocity, leaf_velocity):
+    def prolong(self, velocity, leaf_velocity, masked=False):
         """Owned leaf faces = multilinear interpolation of the base MAC velocity (ghosts
-        valid); then the leaf ghosts are refreshed with the base components' rules."""
+        valid); then the leaf ghosts are refreshed with the base components' rules.
+        masked: only the faces in blocks of the widest nested mask (blocks[-1], after
+        `update`); the others keep their values."""
+        if masked:
+            active, fa = self.blocks[-1], self.f
+        else:
+            active, fa = self._no_mask, 0
         for d in range(self.base.dim):
             src, dst = velocity[d], leaf_velocity[d]
             dst.bc = src.bc
@@ -120,7 +185,7 @@ class Refinement:
             o, n = dl.owned_offset, dl.own_shape
             own = np.array([o[0], o[0] + n[0], o[1], o[1] + n[1], o[2], o[2] + n[2]],
                            dtype=np.int64)
-            K.prolong(src.data, dst.data, c, b, float(self.f), own, self._no_mask, 0)
+            K.prolong(src.data, dst.data, c, b, float(self.f), own, active, fa)
         leaf_velocity.update_ghosts()
 
     _no_mask = np.zeros((1, 1, 1), dtype=np.uint8)

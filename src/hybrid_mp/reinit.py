@@ -69,15 +69,28 @@ class Reinitializer:
         self.stats = {"sweeps": 0, "exchanges": 0, "max_shift": 0.0, "iterations": 0,
                       "interface_cells": 0}
 
+    def _buffer(self, name, shape, dtype):
+        """A reused scratch array (uninitialised; the kernels write what they read)."""
+        if not hasattr(self, "_buffers"):
+            self._buffers = {}
+        a = self._buffers.get(name)
+        if a is None or a.shape != tuple(shape) or a.dtype != dtype:
+            a = self._buffers[name] = np.empty(shape, dtype=dtype)
+        return a
+
     def _dims(self, layout):
         ox, oy, oz = layout.owned_offset
         nx, ny, nz = layout.own_shape
         return ox, oy, oz, nx, ny, nz
 
-    def reinitialize(self, phi, keep_interface=False):
+    def reinitialize(self, phi, keep_interface=False, active=None):
         """Turn the owned values of `phi` into a signed distance, in place; refresh its ghosts.
 
         keep_interface: hold interface cells at their value rather than rescale them.
+        active (optional, the refinement mask): (fa, mask), mask a uint8 array indexed by
+        [kk // fa, jj // fa, ii // fa] of phi's ghosted indices (`kernels.sweeping`): only
+        cells of active blocks are initialised and swept, the others keep their values and
+        are boundary data. None (default): every cell, as before.
         """
         g = self.grid
         lay = phi.layout
@@ -88,14 +101,25 @@ class Reinitializer:
 
         ox, oy, oz, nx, ny, nz = self._dims(lay)
         dim, h = g.dim, g.h
+        if active is None:
+            fa, mask, rows = 0, sweeping.NO_MASK, sweeping.NO_ROWS
+        else:
+            fa, mask = int(active[0]), active[1]
+            rows = np.ascontiguousarray(mask.any(axis=2).astype(np.uint8))
         phi.update_ghosts()
         exchanges = 1
-        phi0 = phi.data.copy()  # the input with valid ghosts, for the zero-crossing diagnostic
+        if fa == 0:
+            phi0 = phi.data.copy()  # the input with valid ghosts, for the zero-crossing diagnostic
+        else:  # only active blocks (ghosts included) are read
+            phi0 = self._buffer("phi0", phi.data.shape, phi.data.dtype)
+            gz, gy, gx = phi.data.shape
+            sweeping.copy_active(phi.data, phi0, 0, 0, 0, gx, gy, gz, mask, fa)
 
-        out = np.empty(lay.own_shape[::-1], dtype=phi.data.dtype)
-        fixed = np.zeros(lay.own_shape[::-1], dtype=np.uint8)
+        out = self._buffer("out", lay.own_shape[::-1], phi.data.dtype)
+        fixed = self._buffer("fixed", lay.own_shape[::-1], np.uint8)
         n_iface, n_bad = sweeping.interface_init(
-            phi.data, out, fixed, ox, oy, oz, nx, ny, nz, dim, h, self.cap, bool(keep_interface)
+            phi.data, out, fixed, ox, oy, oz, nx, ny, nz, dim, h, self.cap, bool(keep_interface),
+            mask, fa
         )
         counts = comm.allreduce(np.array([n_iface, n_bad], dtype=np.int64), op=MPI.SUM)
         n_iface, n_bad = int(counts[0]), int(counts[1])
@@ -106,19 +130,27 @@ class Reinitializer:
         if n_iface == 0:
             # no interface anywhere: nothing to measure a distance from
             if self.band is not None:
-                np.clip(phi.owned, -self.cap, self.cap, out=phi.owned)
+                if fa == 0:
+                    np.clip(phi.owned, -self.cap, self.cap, out=phi.owned)
+                else:
+                    sweeping.copy_active(np.clip(phi.data, -self.cap, self.cap), phi.data,
+                                         ox, oy, oz, nx, ny, nz, mask, fa)
             phi.update_ghosts()
             self.stats["exchanges"] += 1
             return phi
 
-        phi.owned[...] = out
+        if fa == 0:
+            phi.owned[...] = out
+        else:
+            sweeping.copy_active(out, phi.data, ox, oy, oz, nx, ny, nz, mask, fa)
         phi.update_ghosts()
         exchanges += 1
         threshold = self.tol * h
         sweeps = 0
         converged = False
         for it in range(1, self.max_iterations + 1):
-            change = sweeping.sweep(phi.data, fixed, ox, oy, oz, nx, ny, nz, dim, h)
+            change = sweeping.sweep(phi.data, fixed, ox, oy, oz, nx, ny, nz, dim, h, mask, fa,
+                                    rows)
             sweeps += 1 << dim
             phi.update_ghosts()
             exchanges += 1
@@ -132,7 +164,7 @@ class Reinitializer:
                 f"reinitialisation of {phi.name!r} did not converge in {self.max_iterations} "
                 f"rounds of sweeps (last change {change / h:.3g} h > tol {self.tol:g} h)"
             )
-        shift = sweeping.crossing_shift(phi0, phi.data, ox, oy, oz, nx, ny, nz, dim)
+        shift = sweeping.crossing_shift(phi0, phi.data, ox, oy, oz, nx, ny, nz, dim, mask, fa)
         self.stats["max_shift"] = comm.allreduce(float(shift), op=MPI.MAX) * h
         return phi
 

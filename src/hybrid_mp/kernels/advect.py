@@ -15,6 +15,13 @@ check is written so that a NaN position also counts as outside (no out-of-bounds
 
 Kernels loop k, j, i over the owned block given by `own = (i0, i1, j0, j1, k0, k1)` and
 allocate nothing.
+
+Refinement mask (optional, `active`/`fa`): with fa > 0 the owned block is visited as blocks of
+fa^d points, block (bk, bj, bi) holding the points k // fa = bk, j // fa = bj, i // fa = bi
+(local indices of the ghosted array; on the leaf grid of `hybrid_mp.refinement` a block is a
+base cell), and only blocks with active[bk, bj, bi] != 0 are computed; the other points of
+dst are left untouched. fa = 0 visits every point in the original order (today's behaviour).
+The per-point arithmetic is the same either way, so a visited point gets bit-identical values.
 """
 
 import numpy as np
@@ -154,8 +161,18 @@ def _unpack(dv, lo, hi):
     return d, n, f, b
 
 
+_BIG = 1 << 40  # the block size when fa = 0: one block covers the whole owned box
+
+
+@inline
+def _block_range(lo, hi, fa):
+    """Block indices b0..b1 of the points lo..hi-1 (one block when fa = 0)."""
+    F = fa if fa > 0 else _BIG
+    return lo // F, (hi - 1) // F + 1, F
+
+
 @kernel
-def sl_pass(src, dst, u, v, w, s, dv, lo, hi, own, dim3, a1, c_src, c_a1):
+def sl_pass(src, dst, u, v, w, s, dv, lo, hi, own, dim3, a1, c_src, c_a1, active, fa):
     """dst = c_src * SL(src; s) + c_a1 * a1 at every owned point; returns the `outside` count.
 
     SL: c_src = 1, c_a1 = 0. BFECC backward pass fused with the correction:
@@ -165,25 +182,33 @@ def sl_pass(src, dst, u, v, w, s, dv, lo, hi, own, dim3, a1, c_src, c_a1):
     nz, ny, nx = src.shape
     use_a1 = c_a1 != 0.0
     outside = 0
-    for k in range(own[4], own[5]):
-        for j in range(own[2], own[3]):
-            for i in range(own[0], own[1]):
-                bx, by, bz, ok = _trace(u, v, w, i, j, k, s, g, dim3)
-                si, sj, sk, fx, fy, fz, ok2 = _stencil(nz, ny, nx, bx, by, bz)
-                if ok and ok2:
-                    val = _interp_at(src, si, sj, sk, fx, fy, fz)
-                else:
-                    outside += 1
-                    val = src[k, j, i]
-                val *= c_src
-                if use_a1:
-                    val += c_a1 * a1[k, j, i]
-                dst[k, j, i] = val
+    bk0, bk1, F = _block_range(own[4], own[5], fa)
+    bj0, bj1, _ = _block_range(own[2], own[3], fa)
+    bi0, bi1, _ = _block_range(own[0], own[1], fa)
+    for bk in range(bk0, bk1):
+        for bj in range(bj0, bj1):
+            for bi in range(bi0, bi1):
+                if fa > 0 and active[bk, bj, bi] == 0:
+                    continue
+                for k in range(max(own[4], bk * F), min(own[5], (bk + 1) * F)):
+                    for j in range(max(own[2], bj * F), min(own[3], (bj + 1) * F)):
+                        for i in range(max(own[0], bi * F), min(own[1], (bi + 1) * F)):
+                            bx, by, bz, ok = _trace(u, v, w, i, j, k, s, g, dim3)
+                            si, sj, sk, fx, fy, fz, ok2 = _stencil(nz, ny, nx, bx, by, bz)
+                            if ok and ok2:
+                                val = _interp_at(src, si, sj, sk, fx, fy, fz)
+                            else:
+                                outside += 1
+                                val = src[k, j, i]
+                            val *= c_src
+                            if use_a1:
+                                val += c_a1 * a1[k, j, i]
+                            dst[k, j, i] = val
     return outside
 
 
 @kernel
-def limited_pass(src, dst, u, v, w, s, dv, lo, hi, own, dim3, qn, qhat, limit):
+def limited_pass(src, dst, u, v, w, s, dv, lo, hi, own, dim3, qn, qhat, limit, active, fa):
     """BFECC final pass: dst = SL(src = q_corr; s), limited against q^n's stencil -> q_hat.
 
     Where the value leaves [min, max] of the q^n values on the same interpolation stencil, the
@@ -194,27 +219,35 @@ def limited_pass(src, dst, u, v, w, s, dv, lo, hi, own, dim3, qn, qhat, limit):
     nz, ny, nx = src.shape
     outside = 0
     limited = 0
-    for k in range(own[4], own[5]):
-        for j in range(own[2], own[3]):
-            for i in range(own[0], own[1]):
-                bx, by, bz, ok = _trace(u, v, w, i, j, k, s, g, dim3)
-                si, sj, sk, fx, fy, fz, ok2 = _stencil(nz, ny, nx, bx, by, bz)
-                if ok and ok2:
-                    val = _interp_at(src, si, sj, sk, fx, fy, fz)
-                    if limit:
-                        qlo, qhi = _minmax_at(qn, si, sj, sk)
-                        if val < qlo or val > qhi:
-                            limited += _beyond_rounding(val, qlo, qhi)
-                            val = qhat[k, j, i]
-                else:
-                    outside += 1
-                    val = qhat[k, j, i]
-                dst[k, j, i] = val
+    bk0, bk1, F = _block_range(own[4], own[5], fa)
+    bj0, bj1, _ = _block_range(own[2], own[3], fa)
+    bi0, bi1, _ = _block_range(own[0], own[1], fa)
+    for bk in range(bk0, bk1):
+        for bj in range(bj0, bj1):
+            for bi in range(bi0, bi1):
+                if fa > 0 and active[bk, bj, bi] == 0:
+                    continue
+                for k in range(max(own[4], bk * F), min(own[5], (bk + 1) * F)):
+                    for j in range(max(own[2], bj * F), min(own[3], (bj + 1) * F)):
+                        for i in range(max(own[0], bi * F), min(own[1], (bi + 1) * F)):
+                            bx, by, bz, ok = _trace(u, v, w, i, j, k, s, g, dim3)
+                            si, sj, sk, fx, fy, fz, ok2 = _stencil(nz, ny, nx, bx, by, bz)
+                            if ok and ok2:
+                                val = _interp_at(src, si, sj, sk, fx, fy, fz)
+                                if limit:
+                                    qlo, qhi = _minmax_at(qn, si, sj, sk)
+                                    if val < qlo or val > qhi:
+                                        limited += _beyond_rounding(val, qlo, qhi)
+                                        val = qhat[k, j, i]
+                            else:
+                                outside += 1
+                                val = qhat[k, j, i]
+                            dst[k, j, i] = val
     return outside, limited
 
 
 @kernel
-def maccormack_pass(qhat, dst, u, v, w, s, dv, lo, hi, own, dim3, qn, limit):
+def maccormack_pass(qhat, dst, u, v, w, s, dv, lo, hi, own, dim3, qn, limit, active, fa):
     """MacCormack: dst = q_hat + (q^n - SL(q_hat; -s)) / 2, limited as in `limited_pass`.
 
     The limiter's stencil is that of the forward trace (recomputed here, identical to the first
@@ -224,28 +257,74 @@ def maccormack_pass(qhat, dst, u, v, w, s, dv, lo, hi, own, dim3, qn, limit):
     nz, ny, nx = qhat.shape
     outside = 0
     limited = 0
-    for k in range(own[4], own[5]):
-        for j in range(own[2], own[3]):
-            for i in range(own[0], own[1]):
-                here = qhat[k, j, i]
-                bx, by, bz, ok = _trace(u, v, w, i, j, k, -s, g, dim3)
-                si, sj, sk, fx, fy, fz, ok2 = _stencil(nz, ny, nx, bx, by, bz)
-                if not (ok and ok2):
-                    outside += 1
-                    dst[k, j, i] = here
+    bk0, bk1, F = _block_range(own[4], own[5], fa)
+    bj0, bj1, _ = _block_range(own[2], own[3], fa)
+    bi0, bi1, _ = _block_range(own[0], own[1], fa)
+    for bk in range(bk0, bk1):
+        for bj in range(bj0, bj1):
+            for bi in range(bi0, bi1):
+                if fa > 0 and active[bk, bj, bi] == 0:
                     continue
-                val = here + 0.5 * (qn[k, j, i] - _interp_at(qhat, si, sj, sk, fx, fy, fz))
-                if limit:
-                    bx, by, bz, ok = _trace(u, v, w, i, j, k, s, g, dim3)
-                    si, sj, sk, fx, fy, fz, ok2 = _stencil(nz, ny, nx, bx, by, bz)
-                    if ok and ok2:
-                        qlo, qhi = _minmax_at(qn, si, sj, sk)
-                        if val < qlo or val > qhi:
-                            limited += _beyond_rounding(val, qlo, qhi)
-                            val = here
-                    else:
-                        outside += 1
-                        val = here
-                dst[k, j, i] = val
+                for k in range(max(own[4], bk * F), min(own[5], (bk + 1) * F)):
+                    for j in range(max(own[2], bj * F), min(own[3], (bj + 1) * F)):
+                        for i in range(max(own[0], bi * F), min(own[1], (bi + 1) * F)):
+                            here = qhat[k, j, i]
+                            bx, by, bz, ok = _trace(u, v, w, i, j, k, -s, g, dim3)
+                            si, sj, sk, fx, fy, fz, ok2 = _stencil(nz, ny, nx, bx, by, bz)
+                            if not (ok and ok2):
+                                outside += 1
+                                dst[k, j, i] = here
+                                continue
+                            val = here + 0.5 * (qn[k, j, i] - _interp_at(qhat, si, sj, sk, fx, fy, fz))
+                            if limit:
+                                bx, by, bz, ok = _trace(u, v, w, i, j, k, s, g, dim3)
+                                si, sj, sk, fx, fy, fz, ok2 = _stencil(nz, ny, nx, bx, by, bz)
+                                if ok and ok2:
+                                    qlo, qhi = _minmax_at(qn, si, sj, sk)
+                                    if val < qlo or val > qhi:
+                                        limited += _beyond_rounding(val, qlo, qhi)
+                                        val = here
+                                else:
+                                    outside += 1
+                                    val = here
+                            dst[k, j, i] = val
     return outside, limited
 
+
+@kernel
+def copy_active(src, dst, own, active, fa):
+    """dst = src on the owned points of the active blocks (all owned points when fa = 0)."""
+    bk0, bk1, F = _block_range(own[4], own[5], fa)
+    bj0, bj1, _ = _block_range(own[2], own[3], fa)
+    bi0, bi1, _ = _block_range(own[0], own[1], fa)
+    n = 0
+    for bk in range(bk0, bk1):
+        for bj in range(bj0, bj1):
+            for bi in range(bi0, bi1):
+                if fa > 0 and active[bk, bj, bi] == 0:
+                    continue
+                for k in range(max(own[4], bk * F), min(own[5], (bk + 1) * F)):
+                    for j in range(max(own[2], bj * F), min(own[3], (bj + 1) * F)):
+                        for i in range(max(own[0], bi * F), min(own[1], (bi + 1) * F)):
+                            dst[k, j, i] = src[k, j, i]
+                            n += 1
+    return n
+
+
+@kernel
+def count_active(own, active, fa):
+    """The number of owned points in active blocks (all owned points when fa = 0)."""
+    bk0, bk1, F = _block_range(own[4], own[5], fa)
+    bj0, bj1, _ = _block_range(own[2], own[3], fa)
+    bi0, bi1, _ = _block_range(own[0], own[1], fa)
+    n = 0
+    for bk in range(bk0, bk1):
+        for bj in range(bj0, bj1):
+            for bi in range(bi0, bi1):
+                if fa > 0 and active[bk, bj, bi] == 0:
+                    continue
+                nk = min(own[5], (bk + 1) * F) - max(own[4], bk * F)
+                nj = min(own[3], (bj + 1) * F) - max(own[2], bj * F)
+                ni = min(own[1], (bi + 1) * F) - max(own[0], bi * F)
+                n += nk * nj * ni
+    return n

@@ -23,32 +23,94 @@ def prolong(src, dst, c, b, f, own, active, fa):
     nz, ny, nx = src.shape
     inv = 1.0 / f
     written = 0
-    for k in range(own[4], own[5]):
-        z = (k + c[2]) * inv - b[2]
-        if nz > 1:
-            kk = min(max(np.int64(np.floor(z)), 0), nz - 2)
-            fz = z - kk
-        else:
-            kk = 0
-            fz = 0.0
-        for j in range(own[2], own[3]):
-            y = (j + c[1]) * inv - b[1]
-            jj = min(max(np.int64(np.floor(y)), 0), ny - 2)
-            fy = y - jj
-            for i in range(own[0], own[1]):
-                if fa > 0 and active[k // fa, j // fa, i // fa] == 0:
+    F = fa if fa > 0 else (1 << 40)  # one block covers the owned box when fa = 0
+    for bk in range(own[4] // F, (own[5] - 1) // F + 1):
+        for bj in range(own[2] // F, (own[3] - 1) // F + 1):
+            for bi in range(own[0] // F, (own[1] - 1) // F + 1):
+                if fa > 0 and active[bk, bj, bi] == 0:
                     continue
-                x = (i + c[0]) * inv - b[0]
-                ii = min(max(np.int64(np.floor(x)), 0), nx - 2)
-                fx = x - ii
-                c00 = src[kk, jj, ii] + fx * (src[kk, jj, ii + 1] - src[kk, jj, ii])
-                c10 = src[kk, jj + 1, ii] + fx * (src[kk, jj + 1, ii + 1] - src[kk, jj + 1, ii])
-                v = c00 + fy * (c10 - c00)
-                if nz > 1:
-                    c01 = src[kk + 1, jj, ii] + fx * (src[kk + 1, jj, ii + 1] - src[kk + 1, jj, ii])
-                    c11 = src[kk + 1, jj + 1, ii] + fx * (src[kk + 1, jj + 1, ii + 1]
-                                                         - src[kk + 1, jj + 1, ii])
-                    v = v + fz * (c01 + fy * (c11 - c01) - v)
-                dst[k, j, i] = v
-                written += 1
+                for k in range(max(own[4], bk * F), min(own[5], (bk + 1) * F)):
+                    z = (k + c[2]) * inv - b[2]
+                    if nz > 1:
+                        kk = min(max(np.int64(np.floor(z)), 0), nz - 2)
+                        fz = z - kk
+                    else:
+                        kk = 0
+                        fz = 0.0
+                    for j in range(max(own[2], bj * F), min(own[3], (bj + 1) * F)):
+                        y = (j + c[1]) * inv - b[1]
+                        jj = min(max(np.int64(np.floor(y)), 0), ny - 2)
+                        fy = y - jj
+                        for i in range(max(own[0], bi * F), min(own[1], (bi + 1) * F)):
+                            x = (i + c[0]) * inv - b[0]
+                            ii = min(max(np.int64(np.floor(x)), 0), nx - 2)
+                            fx = x - ii
+                            c00 = src[kk, jj, ii] + fx * (src[kk, jj, ii + 1] - src[kk, jj, ii])
+                            c10 = src[kk, jj + 1, ii] + fx * (src[kk, jj + 1, ii + 1]
+                                                              - src[kk, jj + 1, ii])
+                            v = c00 + fy * (c10 - c00)
+                            if nz > 1:
+                                c01 = src[kk + 1, jj, ii] + fx * (src[kk + 1, jj, ii + 1]
+                                                                  - src[kk + 1, jj, ii])
+                                c11 = src[kk + 1, jj + 1, ii] + fx * (src[kk + 1, jj + 1, ii + 1]
+                                                                      - src[kk + 1, jj + 1, ii])
+                                v = v + fz * (c01 + fy * (c11 - c01) - v)
+                            dst[k, j, i] = v
+                            written += 1
     return written
+
+
+@jit
+def near_blocks(phi, off, f, fz, band, near):
+    """near[bk, bj, bi] (owned base cells) = 1 if some leaf cell of the block has |phi| < band.
+    off = local index (i, j, k) of the first owned leaf cell; fz = f in 3D, 1 in 2D."""
+    nbz, nby, nbx = near.shape
+    for bk in range(nbz):
+        for bj in range(nby):
+            for bi in range(nbx):
+                hit = 0
+                for k in range(off[2] + bk * fz, off[2] + (bk + 1) * fz):
+                    for j in range(off[1] + bj * f, off[1] + (bj + 1) * f):
+                        for i in range(off[0] + bi * f, off[0] + (bi + 1) * f):
+                            if abs(phi[k, j, i]) < band:
+                                hit = 1
+                                break
+                        if hit:
+                            break
+                    if hit:
+                        break
+                near[bk, bj, bi] = hit
+
+
+@jit
+def clamp_outside(phi, off, f, fz, mask, cap):
+    """Leaf cells of owned base cells with mask = 0: phi = cap where phi > 0, else -cap."""
+    nbz, nby, nbx = mask.shape
+    for bk in range(nbz):
+        for bj in range(nby):
+            for bi in range(nbx):
+                if mask[bk, bj, bi]:
+                    continue
+                for k in range(off[2] + bk * fz, off[2] + (bk + 1) * fz):
+                    for j in range(off[1] + bj * f, off[1] + (bj + 1) * f):
+                        for i in range(off[0] + bi * f, off[0] + (bi + 1) * f):
+                            phi[k, j, i] = cap if phi[k, j, i] > 0 else -cap
+
+
+@jit
+def water_sum(phi, off, n, h):
+    """Sum over the owned leaf cells (first at local index off, n cells per axis, (i, j, k))
+    of the smeared water indicator H(-phi) of `levelset.heaviside_water`, taken as exactly
+    1 / 0 where |phi| >= 1.5 h (where the formula gives 1 / 0 to within 1e-16)."""
+    w = 1.5 * h
+    total = 0.0
+    for k in range(off[2], off[2] + n[2]):
+        for j in range(off[1], off[1] + n[1]):
+            for i in range(off[0], off[0] + n[0]):
+                v = phi[k, j, i]
+                if v <= -w:
+                    total += 1.0
+                elif v < w:
+                    p = v / w
+                    total += 0.5 * (1.0 - p - np.sin(np.pi * p) / np.pi)
+    return total

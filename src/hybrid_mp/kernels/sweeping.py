@@ -8,6 +8,12 @@ The level set is swept *signed and in place*: a cell's sign never changes (water
 negative), the kernels work on |phi| and write the sign back. A non-interface cell's face
 neighbours all share its sign (a sign change to a face neighbour makes it an interface cell),
 so one unsigned sweep equals separate sweeps of the water and the air side.
+
+Refinement mask (optional `active`, `fa`): with fa > 0 only cells in active blocks are
+visited, block (bk, bj, bi) = (kk // fa, jj // fa, ii // fa) of the ghosted indices (a base
+cell of `hybrid_mp.refinement`'s leaf grid; fa divides the ghosted offsets and owned sizes).
+The visiting order of the visited cells is the unmasked order, so a cell whose inputs are the
+same gets the same value. fa = 0 (with NO_MASK, NO_ROWS) visits every owned cell, as before.
 """
 
 import numpy as np
@@ -18,8 +24,18 @@ INF = np.inf
 TINY = 5e-324
 
 
+NO_MASK = np.zeros((1, 1, 1), dtype=np.uint8)  # with fa = 0: no mask
+NO_ROWS = np.zeros((1, 1), dtype=np.uint8)
+
+
 @jit
-def interface_init(phi, out, fixed, ox, oy, oz, nx, ny, nz, dim, h, cap, keep):
+def _on(active, fa, kk, jj, ii):
+    return fa == 0 or active[kk // fa, jj // fa, ii // fa] != 0
+
+
+@jit
+def interface_init(phi, out, fixed, ox, oy, oz, nx, ny, nz, dim, h, cap, keep,
+                   active, fa):
     """Initial values of the owned cells; returns (interface cells, non-finite inputs).
 
     `phi` must have valid ghosts. A cell with a sign change to a face neighbour is an interface
@@ -33,46 +49,52 @@ def interface_init(phi, out, fixed, ox, oy, oz, nx, ny, nz, dim, h, cap, keep):
     """
     n_iface = 0
     n_bad = 0
-    for k in range(nz):
-        kk = k + oz
-        for j in range(ny):
-            jj = j + oy
-            for i in range(nx):
-                ii = i + ox
-                p = phi[kk, jj, ii]
-                if not np.isfinite(p):
-                    n_bad += 1
-                    out[k, j, i] = p
-                    fixed[k, j, i] = 0
+    F = fa if fa > 0 else (1 << 40)  # one block covers the box when fa = 0
+    for bk in range(oz // F, (oz + nz - 1) // F + 1):
+        for bj in range(oy // F, (oy + ny - 1) // F + 1):
+            for bi in range(ox // F, (ox + nx - 1) // F + 1):
+                if fa > 0 and active[bk, bj, bi] == 0:
                     continue
-                water = p <= 0.0
-                cross = False
-                g2 = 0.0
-                for axis in range(dim):
-                    if axis == 0:
-                        pm = phi[kk, jj, ii - 1]
-                        pp = phi[kk, jj, ii + 1]
-                    elif axis == 1:
-                        pm = phi[kk, jj - 1, ii]
-                        pp = phi[kk, jj + 1, ii]
-                    else:
-                        pm = phi[kk - 1, jj, ii]
-                        pp = phi[kk + 1, jj, ii]
-                    if ((pm <= 0.0) != water) or ((pp <= 0.0) != water):
-                        cross = True
-                    g = max(abs(p - pm), abs(pp - p)) / h
-                    g2 += g * g
-                if cross:
-                    # g2 > 0: the crossing neighbour differs from p (one is <= 0, one > 0)
-                    d = min(abs(p) if keep else abs(p) / np.sqrt(g2), cap)
-                    if not water and d <= 0.0:
-                        d = TINY  # an underflow must not turn air (phi > 0) into water
-                    out[k, j, i] = -d if water else d
-                    fixed[k, j, i] = 1
-                    n_iface += 1
-                else:
-                    out[k, j, i] = -cap if water else cap
-                    fixed[k, j, i] = 0
+                for kk in range(max(oz, bk * F), min(oz + nz, (bk + 1) * F)):
+                    k = kk - oz
+                    for jj in range(max(oy, bj * F), min(oy + ny, (bj + 1) * F)):
+                        j = jj - oy
+                        for ii in range(max(ox, bi * F), min(ox + nx, (bi + 1) * F)):
+                            i = ii - ox
+                            p = phi[kk, jj, ii]
+                            if not np.isfinite(p):
+                                n_bad += 1
+                                out[k, j, i] = p
+                                fixed[k, j, i] = 0
+                                continue
+                            water = p <= 0.0
+                            cross = False
+                            g2 = 0.0
+                            for axis in range(dim):
+                                if axis == 0:
+                                    pm = phi[kk, jj, ii - 1]
+                                    pp = phi[kk, jj, ii + 1]
+                                elif axis == 1:
+                                    pm = phi[kk, jj - 1, ii]
+                                    pp = phi[kk, jj + 1, ii]
+                                else:
+                                    pm = phi[kk - 1, jj, ii]
+                                    pp = phi[kk + 1, jj, ii]
+                                if ((pm <= 0.0) != water) or ((pp <= 0.0) != water):
+                                    cross = True
+                                g = max(abs(p - pm), abs(pp - p)) / h
+                                g2 += g * g
+                            if cross:
+                                # g2 > 0: the crossing neighbour differs from p (one is <= 0, one > 0)
+                                d = min(abs(p) if keep else abs(p) / np.sqrt(g2), cap)
+                                if not water and d <= 0.0:
+                                    d = TINY  # an underflow must not turn air (phi > 0) into water
+                                out[k, j, i] = -d if water else d
+                                fixed[k, j, i] = 1
+                                n_iface += 1
+                            else:
+                                out[k, j, i] = -cap if water else cap
+                                fixed[k, j, i] = 0
     return n_iface, n_bad
 
 
@@ -98,13 +120,16 @@ def godunov(a, b, c, h):
 
 
 @jit
-def sweep(u, fixed, ox, oy, oz, nx, ny, nz, dim, h):
+def sweep(u, fixed, ox, oy, oz, nx, ny, nz, dim, h, active, fa, rows):
     """The 2^dim Gauss-Seidel sweeps over the owned block, min-updating non-fixed cells in place.
+    With a mask, rows[kk // fa, jj // fa] = 0 skips rows of blocks without an active block.
 
     Ghost values are boundary data (wall ghosts are mirrors: a Neumann wall never lowers a
     value). Returns the largest decrease of |u| (inf when a cell first becomes finite).
     """
     change = 0.0
+    F = fa if fa > 0 else nx  # cells per block along x (one block when fa = 0)
+    nb = nx // F
     for s in range(1 << dim):
         rx = s & 1
         ry = (s >> 1) & 1
@@ -115,60 +140,98 @@ def sweep(u, fixed, ox, oy, oz, nx, ny, nz, dim, h):
             for jc in range(ny):
                 j = ny - 1 - jc if ry else jc
                 jj = j + oy
-                for ic in range(nx):
-                    i = nx - 1 - ic if rx else ic
-                    if fixed[k, j, i]:
+                if fa > 0 and rows[kk // fa, jj // fa] == 0:
+                    continue
+                for bc in range(nb):
+                    bb = nb - 1 - bc if rx else bc
+                    if fa > 0 and active[kk // fa, jj // fa, (ox + bb * F) // fa] == 0:
                         continue
-                    ii = i + ox
-                    v = u[kk, jj, ii]
-                    old = abs(v)
-                    a = min(abs(u[kk, jj, ii - 1]), abs(u[kk, jj, ii + 1]))
-                    b = min(abs(u[kk, jj - 1, ii]), abs(u[kk, jj + 1, ii]))
-                    if dim == 3:
-                        c = min(abs(u[kk - 1, jj, ii]), abs(u[kk + 1, jj, ii]))
-                    else:
-                        c = INF
-                    if min(a, min(b, c)) + 0.0 >= old:
-                        continue  # the update exceeds its smallest input: no decrease possible
-                    new = godunov(a, b, c, h)
-                    if new < old:
-                        if old - new > change:
-                            change = old - new
-                        u[kk, jj, ii] = -new if v <= 0.0 else new
+                    for ic in range(F):
+                        i = bb * F + (F - 1 - ic if rx else ic)
+                        if fixed[k, j, i]:
+                            continue
+                        ii = i + ox
+                        v = u[kk, jj, ii]
+                        old = abs(v)
+                        a = min(abs(u[kk, jj, ii - 1]), abs(u[kk, jj, ii + 1]))
+                        b = min(abs(u[kk, jj - 1, ii]), abs(u[kk, jj + 1, ii]))
+                        if dim == 3:
+                            c = min(abs(u[kk - 1, jj, ii]), abs(u[kk + 1, jj, ii]))
+                        else:
+                            c = INF
+                        if min(a, min(b, c)) + 0.0 >= old:
+                            continue  # the update exceeds its smallest input: no decrease possible
+                        new = godunov(a, b, c, h)
+                        if new < old:
+                            if old - new > change:
+                                change = old - new
+                            u[kk, jj, ii] = -new if v <= 0.0 else new
     return change
 
 
 @jit
-def crossing_shift(phi0, u, ox, oy, oz, nx, ny, nz, dim):
+def crossing_shift(phi0, u, ox, oy, oz, nx, ny, nz, dim, active, fa):
     """Largest displacement, in cells, of a linear zero crossing between face neighbours.
 
     Pairs are (owned cell, its upper neighbour) on each axis, so every grid edge is counted by
-    exactly one rank. Both arrays need valid ghosts.
+    exactly one rank. Both arrays need valid ghosts. With a mask only pairs from active cells
+    count, and phi0 is only read in active blocks (elsewhere the reinitialisation did not
+    change u, so u stands for it).
     """
     shift = 0.0
-    for k in range(nz):
-        kk = k + oz
-        for j in range(ny):
-            jj = j + oy
-            for i in range(nx):
-                ii = i + ox
-                p0 = phi0[kk, jj, ii]
-                p1 = u[kk, jj, ii]
-                for axis in range(dim):
-                    if axis == 0:
-                        q0 = phi0[kk, jj, ii + 1]
-                        q1 = u[kk, jj, ii + 1]
-                    elif axis == 1:
-                        q0 = phi0[kk, jj + 1, ii]
-                        q1 = u[kk, jj + 1, ii]
-                    else:
-                        q0 = phi0[kk + 1, jj, ii]
-                        q1 = u[kk + 1, jj, ii]
-                    if (p0 <= 0.0) == (q0 <= 0.0):
-                        continue
-                    t0 = p0 / (p0 - q0)
-                    t1 = p1 / (p1 - q1)
-                    d = abs(t1 - t0)
-                    if d > shift:
-                        shift = d
+    F = fa if fa > 0 else (1 << 40)  # one block covers the box when fa = 0
+    for bk in range(oz // F, (oz + nz - 1) // F + 1):
+        for bj in range(oy // F, (oy + ny - 1) // F + 1):
+            for bi in range(ox // F, (ox + nx - 1) // F + 1):
+                if fa > 0 and active[bk, bj, bi] == 0:
+                    continue
+                for kk in range(max(oz, bk * F), min(oz + nz, (bk + 1) * F)):
+                    k = kk - oz
+                    for jj in range(max(oy, bj * F), min(oy + ny, (bj + 1) * F)):
+                        j = jj - oy
+                        for ii in range(max(ox, bi * F), min(ox + nx, (bi + 1) * F)):
+                            i = ii - ox
+                            p0 = phi0[kk, jj, ii]
+                            p1 = u[kk, jj, ii]
+                            for axis in range(dim):
+                                if axis == 0:
+                                    k2, j2, i2 = kk, jj, ii + 1
+                                elif axis == 1:
+                                    k2, j2, i2 = kk, jj + 1, ii
+                                else:
+                                    k2, j2, i2 = kk + 1, jj, ii
+                                q1 = u[k2, j2, i2]
+                                q0 = phi0[k2, j2, i2] if _on(active, fa, k2, j2, i2) else q1
+                                if (p0 <= 0.0) == (q0 <= 0.0):
+                                    continue
+                                t0 = p0 / (p0 - q0)
+                                t1 = p1 / (p1 - q1)
+                                d = abs(t1 - t0)
+                                if d > shift:
+                                    shift = d
     return shift
+
+
+@jit
+def copy_active(src, dst, ox, oy, oz, nx, ny, nz, active, fa):
+    """dst[kk, jj, ii] = src[k, j, i] (or src[kk, jj, ii] when src has dst's shape) for the
+    cells (k, j, i) of the box (ox, oy, oz) + (nx, ny, nz) in active blocks (all if fa = 0)."""
+    same = src.shape[0] == dst.shape[0] and src.shape[1] == dst.shape[1] \
+        and src.shape[2] == dst.shape[2]
+    F = fa if fa > 0 else (1 << 40)  # one block covers the box when fa = 0
+    for bk in range(oz // F, (oz + nz - 1) // F + 1):
+        for bj in range(oy // F, (oy + ny - 1) // F + 1):
+            for bi in range(ox // F, (ox + nx - 1) // F + 1):
+                if fa > 0 and active[bk, bj, bi] == 0:
+                    continue
+                for kk in range(max(oz, bk * F), min(oz + nz, (bk + 1) * F)):
+                    k = kk - oz
+                    for jj in range(max(oy, bj * F), min(oy + ny, (bj + 1) * F)):
+                        j = jj - oy
+                        for ii in range(max(ox, bi * F), min(ox + nx, (bi + 1) * F)):
+                            i = ii - ox
+                            if same:
+                                dst[kk, jj, ii] = src[kk, jj, ii]
+                            else:
+                                dst[kk, jj, ii] = src[k, j, i]
+
