@@ -7,7 +7,8 @@
 Method
 - Interface cells (a sign change to a face neighbour; phi <= 0 is water) are held fixed, at
   their own value (`keep_interface=True`, for a level set that is already near a distance:
-  the map is then idempotent and repeated reinitialisation never moves the interface) or at a
+  the map is then idempotent and repeated reinitialisation never moves the interface; cells
+  whose |grad phi| left [0.5, 2], e.g. in a collapsing sheet, are rescaled) or at a
   first-order estimate phi / |g| (`keep_interface=False`, for an arbitrary input). Rescaling
   every step is not idempotent on curved interfaces: measured on the 3D deformation test at
   64^3, it moved the interface outwards by a fraction of a cell a step and grew the water

@@ -37,7 +37,7 @@ def kinematic(quick=False):
     cases += [("deformation", r, s) for r in deform_res for s in ("semi-lagrangian", "bfecc")]
     rows = []
     for scene, res, scheme in cases:
-        sets = [f"grid.resolution={res}", f"advection.scheme={scheme}"]
+        sets = [f"grid.resolution={res}", f"advection.scheme={scheme}", "levelset.method=plain"]
         outdir = os.path.join("output", "validation", f"{scene}-{res}-{scheme}")
         sim, wall = run_case(scene, sets, outdir)
         fig = sim.figures()

@@ -21,6 +21,8 @@ import numpy as np
 from hybrid_mp.kernels import jit
 
 INF = np.inf
+# |grad phi| range within which `keep` holds an interface cell's value (see interface_init)
+KEEP_LO, KEEP_HI = 0.5, 2.0
 TINY = 5e-324
 
 
@@ -43,9 +45,10 @@ def interface_init(phi, out, fixed, ox, oy, oz, nx, ny, nz, dim, h, cap, keep,
     one-sided difference), fixed = 1. Because the difference towards a crossing neighbour is
     part of g, |out| never exceeds the linear crossing distance along any axis (<= h), and the
     larger one-sided difference stays valid at walls, where the mirrored ghost makes the
-    backward difference zero. With `keep`, interface cells keep their value instead: that map
-    is idempotent, so reinitialising every step never moves the interface. Other cells get
-    sign * cap (cap = inf without a band), fixed = 0.
+    backward difference zero. With `keep`, interface cells keep their value instead while
+    their |g| is in [KEEP_LO, KEEP_HI]: that map is idempotent, so reinitialising every step
+    never moves the interface; a cell whose level set has gone flat or steep (a collapsing
+    sheet) is rescaled. Other cells get sign * cap (cap = inf without a band), fixed = 0.
     """
     n_iface = 0
     n_bad = 0
@@ -86,7 +89,9 @@ def interface_init(phi, out, fixed, ox, oy, oz, nx, ny, nz, dim, h, cap, keep,
                                 g2 += g * g
                             if cross:
                                 # g2 > 0: the crossing neighbour differs from p (one is <= 0, one > 0)
-                                d = min(abs(p) if keep else abs(p) / np.sqrt(g2), cap)
+                                gn = np.sqrt(g2)
+                                hold = keep and KEEP_LO <= gn <= KEEP_HI
+                                d = min(abs(p) if hold else abs(p) / gn, cap)
                                 if not water and d <= 0.0:
                                     d = TINY  # an underflow must not turn air (phi > 0) into water
                                 out[k, j, i] = -d if water else d
