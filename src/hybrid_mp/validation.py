@@ -200,8 +200,9 @@ def pls(quick=False):
         for scene, r, base, method, scheme, steps, ratio, markers, wall in rows:
             print(f"| {scene} | {r} | {base} | {method} | {scheme} | {steps} | {ratio:.4f} | "
                   f"{100 * (1 - ratio):+.2f}% | {markers} | {wall:.1f} |")
-        print("reference: exact ratio 1; plain baselines (docs/validation.md): zalesak 100 "
-              "BFECC 2.93% loss, SL 38.2%; deformation 64^3 BFECC about 18.6%")
+        print("reference: the exact ratio is 1 (the shapes return); the plain rows are the "
+              "baseline; goals: zalesak < 1% and 10x below plain, deformation < 3%, coarser "
+              "base within 1.5x of the uniform leaf grid")
         sys.stdout.flush()
 
 
