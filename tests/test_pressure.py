@@ -29,8 +29,8 @@ def _bubble_phi(grid, centre=(0.45, 0.4, 0.55), radius=0.2):
     return phi
 
 
-def _random_velocity(grid, seed=0):
-    u = grid.new_velocity()
+def _random_velocity(grid, seed=0, boundary=None):
+    u = grid.new_velocity(boundary=boundary)
     rng = np.random.default_rng(seed + grid.comm.rank)
     for c in u.components:
         c.owned[...] = rng.standard_normal(c.owned.shape)
@@ -59,7 +59,7 @@ def test_projection_is_divergence_free(dim, boundary, periodic, method):
     g = _grid(dim, periodic=periodic)
     phi = _bubble_phi(g)
     beta = face_coefficients(g, phi, RHO_W, RHO_A, method)
-    u = _random_velocity(g)
+    u = _random_velocity(g, boundary=boundary)
     scale = u.max_component() / g.h
     div0 = np.abs(Projection(g, boundary).divergence(u)).max()
     assert div0 > 0.1 * scale  # a strongly divergent u*
@@ -95,11 +95,12 @@ def test_inflow_face_keeps_its_velocity():
     g = _grid(2, 48)
     phi = _bubble_phi(g)
     beta = face_coefficients(g, phi, RHO_W, RHO_A)
-    u = _random_velocity(g, seed=4)
+    boundary = {"x_lower": "inflow", "x_upper": "open"}
+    u = _random_velocity(g, seed=4, boundary=boundary)
     inflow = 0.5 * (1 + np.sin(np.pi * g.coordinates(g.faces[0])[1]))  # profile along y
     first = -g.faces[0].ghost_start[0]
     u[0].data[:, :, first] = inflow[:, :, 0]
-    proj = Projection(g, {"x_lower": "inflow", "x_upper": "open"}, rtol=1e-10)
+    proj = Projection(g, boundary, rtol=1e-10)
     stats = proj.project(u, beta, DT)
     assert stats["div_max"] < 1e-9 * u.max_component() / g.h
     rows = g.faces[0].owned[1]  # owned y rows (y ghosts beyond the walls are mirrored)
@@ -123,10 +124,11 @@ def test_hydrostatic_pool_stays_at_rest(dim, top, method):
     phi = g.new_field("phi")
     phi.data[...] = g.coordinates(g.cells)[up] - 0.6
     phi.update_ghosts()
-    u = g.new_velocity()
+    boundary = {f"{'xyz'[up]}_upper": top}
+    u = g.new_velocity(boundary=boundary)
     u[up].owned[...] = -DT * G
     u.update_ghosts()  # walls: zero normal velocity
-    proj = Projection(g, {f"{'xyz'[up]}_upper": top}, rtol=1e-10)
+    proj = Projection(g, boundary, rtol=1e-10)
     stats = proj.project(u, face_coefficients(g, phi, RHO_W, RHO_A, method), DT)
     assert u.max_component() < 1e-8 * G * DT, (u.max_component() / (G * DT), stats)
     # the pressure increases downwards by rho g h per water cell
@@ -168,7 +170,7 @@ MPI_SCRIPT = textwrap.dedent("""
         centre = (0.45, 0.4, 0.55)
         phi.data[...] = 0.2 - np.sqrt(sum((x - c) ** 2 for x, c in zip(X[:dim], centre)))
         phi.update_ghosts()
-        u = g.new_velocity()
+        u = g.new_velocity(boundary=boundary)
         for d, c in enumerate(u.components):  # an analytic u*, the same on any partition
             Xf = g.coordinates(c.layout)
             c.data[...] = np.sin(3 * Xf[0] + d) * np.cos(2 * Xf[1] - d) + (d == dim - 1) * -0.1
@@ -319,14 +321,14 @@ def test_reassembly_keeps_the_structure(dim):
     boundary = {f"{'xyz'[dim - 1]}_upper": "open"}
     proj = Projection(g, boundary, rtol=1e-11)
     A = proj.A
-    u = _random_velocity(g, seed=1)
+    u = _random_velocity(g, seed=1, boundary=boundary)
     proj.project(u, face_coefficients(g, _bubble_phi(g), RHO_W, RHO_A), DT)
     info1 = A.getInfo()
     # a different bubble: new values, same pattern
     beta2 = face_coefficients(g, _bubble_phi(g, centre=(0.6, 0.3, 0.4), radius=0.15),
                               RHO_W, RHO_A)
-    u2 = _random_velocity(g, seed=2)
-    u_fresh = _random_velocity(g, seed=2)
+    u2 = _random_velocity(g, seed=2, boundary=boundary)
+    u_fresh = _random_velocity(g, seed=2, boundary=boundary)
     stats = proj.project(u2, beta2, DT)
     info2 = A.getInfo()
     assert proj.A is A and proj.ksp.getOperators()[0].handle == A.handle
@@ -352,11 +354,12 @@ def test_warm_start_uses_the_previous_pressure():
     g = _grid(2, 64)
     phi = _bubble_phi(g)
     beta = face_coefficients(g, phi, RHO_W, RHO_A)
-    proj = Projection(g, {"y_upper": "open"}, rtol=1e-8)
+    boundary = {"y_upper": "open"}
+    proj = Projection(g, boundary, rtol=1e-8)
     up = g.dim - 1
     its = []
     for _ in range(2):  # the same u* twice: the second solve starts at the answer
-        u = g.new_velocity()
+        u = g.new_velocity(boundary=boundary)
         u[up].owned[...] = -DT * G
         u.update_ghosts()
         its.append(proj.project(u, beta, DT)["iterations"])
@@ -383,3 +386,10 @@ def test_face_coefficients_values():
     np.testing.assert_allclose(hm[0][0, j, i6], 0.5 * (1 / RHO_W + 1 / RHO_A))
     for b in gf + hm:
         assert np.all(np.isfinite(b)) and b.min() >= 1 / RHO_W - 1e-15 and b.max() <= 1 / RHO_A
+
+
+def test_velocity_made_without_the_open_face_is_refused():
+    g = _grid(2, 16)
+    proj = Projection(g, {"y_upper": "open"})
+    with pytest.raises(UsageError, match="y_upper"):
+        proj.project(_random_velocity(g), face_coefficients(g, _bubble_phi(g), RHO_W, RHO_A), DT)

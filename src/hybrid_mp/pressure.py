@@ -19,9 +19,9 @@ Discretisation (MAC grid, cubic cells of size h)
   "open": Dirichlet p = 0 on the face (half a cell from the centre: A_cc += 2 beta_f); the
       face velocity is updated with the one-sided gradient 2 p_c / h.
   "periodic": must match the grid's periodic flag on that axis.
-  On exit the velocity's ghosts are refreshed by its own rules (MACVelocity made with the same
-  boundary), except that a normal component is never zeroed on an open or inflow face: a side
-  whose rule is "odd" there is refreshed as "copy" (face kept, constant extension beyond).
+  The velocity must be made with the same boundary (grid.new_velocity(boundary=...)), so its
+  own ghost rules keep the normal velocity on open and inflow faces; a velocity whose rules
+  would zero it there is refused. On exit its ghosts are refreshed by those rules.
   Without an open face the problem is singular (constants): a constant null space is attached
   to the matrix, the right-hand side is made compatible (its mean is removed) and the returned
   pressure has zero mean.
@@ -409,6 +409,7 @@ class Projection:
         g = self.grid
         if not dt > 0:
             raise UsageError(f"projection dt = {dt!r}; allowed: a number > 0")
+        self._check_velocity_rules(velocity)
         h = g.h
         comm = g.comm
         t0 = time.perf_counter()
@@ -457,7 +458,7 @@ class Projection:
         p.owned[...] = self.x.getArray().reshape(self.star.own_shape[::-1])
         p.update_ghosts()
         self._correct(velocity, beta, dt)
-        self.refresh_velocity_ghosts(velocity)
+        velocity.update_ghosts()
         div_max = comm.allreduce(float(np.abs(self.divergence(velocity)).max(initial=0.0)),
                                  op=_mpi_max())
         self.stats = {
@@ -514,28 +515,16 @@ class Projection:
                     grad[idx] = 0.0
             u[fo] -= dt * bf * grad
 
-    def refresh_velocity_ghosts(self, velocity):
-        """velocity.update_ghosts(), but never zero the normal velocity on open and inflow
-        faces: where the velocity's own ghost rule for such a side is "odd" (a wall rule, e.g.
-        a MACVelocity made without this boundary), that side uses "copy" (face kept, constant
-        extension beyond, as MACVelocity does for open and prescribed faces) for this refresh."""
+    def _check_velocity_rules(self, velocity):
+        """The velocity must be made with this boundary (grid.new_velocity(boundary=...)): its
+        ghost refresh would otherwise zero the normal velocity on open and inflow faces."""
         for d, comp in enumerate(velocity.components):
-            bc = comp.bc
-            rules = [list(pair) for pair in bc]
-            changed = False
             for s, side in enumerate(("lower", "upper")):
-                if self.boundary[f"{AXES[d]}_{side}"] in ("open", "inflow") and rules[d][s] == "odd":
-                    rules[d][s] = "copy"
-                    changed = True
-            if not changed:
-                comp.update_ghosts()
-                continue
-            comp.bc = tuple(tuple(pair) for pair in rules)
-            try:
-                comp.update_ghosts()
-            finally:
-                comp.bc = bc
-        return velocity
+                face = f"{AXES[d]}_{side}"
+                if self.boundary[face] in ("open", "inflow") and comp.bc[d][s] == "odd":
+                    raise UsageError(f"velocity {velocity.name!r} treats {face} as a wall but "
+                                     f"the projection has it {self.boundary[face]!r}: make it "
+                                     "with grid.new_velocity(boundary=...)")
 
 _DUMMY = np.zeros((1, 1, 1))
 
