@@ -178,6 +178,20 @@ class Grid:
             coords.append(x.reshape(bshape))
         return tuple(coords)
 
+    def cells_beside_faces(self, a, d):
+        """The values of the cell array `a` (ghosted) below and above each face of axis d, as
+        two arrays in the index space of `faces[d]` (faces at the block's edge reuse their
+        one cell)."""
+        ax = 2 - d
+        pad = [(0, 0)] * 3
+        pad[ax] = (1, 1)
+        p = np.pad(a, pad, mode="edge")  # padded index = cell local index + 1
+        off = self.faces[d].ghost_start[d] - self.cells.ghost_start[d]
+        n = self.faces[d].ghost_shape[d]
+        lo, hi = [slice(None)] * 3, [slice(None)] * 3
+        lo[ax], hi[ax] = slice(off, off + n), slice(off + 1, off + n + 1)
+        return p[tuple(lo)], p[tuple(hi)]
+
     def local_origin(self, layout):
         """Physical position of the ghosted block's point (0, 0, 0) of `layout`, (x, y, z)."""
         return tuple(

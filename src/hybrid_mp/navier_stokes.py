@@ -162,6 +162,7 @@ class TwoPhaseFlow(Stage):
             beta = face_coefficients(g, phi, self.rho_w, self.rho_a, self.density)
         self._add_surface_tension(g, vel, phi, hw, beta, dt)
         self._set_inflow(g, vel, state.time + dt)
+        vel.update_ghosts()  # the forces wrote owned faces; the projection reads the block
         stats = self.projection.project(vel, beta, dt)
         self._figures = {k: stats[k] for k in ("iterations", "residual", "div_max", "setup_s",
                                                "solve_s")}
@@ -184,11 +185,11 @@ class TwoPhaseFlow(Stage):
             if self.gravity[d]:
                 i0, i1, j0, j1, k0, k1 = self._rest[d]
                 vel[d].data[k0:k1, j0:j1, i0:i1] += dt * self.gravity[d]
-        vel.update_ghosts()
 
     def _add_viscosity(self, g, vel, hw, dt):
         if self.mu_w == 0 and self.mu_a == 0:
             return
+        vel.update_ghosts()  # the stress reads the neighbours of every face
         mu = self.mu_a + (self.mu_w - self.mu_a) * hw
         u, v, w = vel.arrays()
         new = [c.data.copy() for c in vel.components]
@@ -198,21 +199,13 @@ class TwoPhaseFlow(Stage):
                                dt / g.h**2)
         for c, a in zip(vel.components, new):
             c.data[...] = a
-        vel.update_ghosts()
 
     @staticmethod
     def _face_blend(g, d, hw, water, air):
         """water/air property blended by the mean Heaviside of the two cells beside each face,
         on the face array's index space (faces at the edge of the block reuse their cell)."""
-        ax = 2 - d
-        lay = g.faces[d]
-        pad = [(0, 0)] * 3
-        pad[ax] = (1, 1)
-        hp = np.pad(hw, pad, mode="edge")
-        n = lay.ghost_shape[d]
-        lo, hi = [slice(None)] * 3, [slice(None)] * 3
-        lo[ax], hi[ax] = slice(0, n), slice(1, n + 1)
-        hf = 0.5 * (hp[tuple(lo)] + hp[tuple(hi)])
+        below, above = g.cells_beside_faces(hw, d)
+        hf = 0.5 * (below + above)
         return air + (water - air) * hf
 
     def _add_surface_tension(self, g, vel, phi, hw, beta, dt):
@@ -229,7 +222,6 @@ class TwoPhaseFlow(Stage):
             kf = 0.5 * (kappa[box] + kappa[below])
             force = self.sigma * kf * (hw[box] - hw[below]) / g.h
             vel[d].data[box] += dt * beta[d][box] * force
-        vel.update_ghosts()
 
     def _set_inflow(self, g, vel, t):
         if not self.inflow:
@@ -246,7 +238,6 @@ class TwoPhaseFlow(Stage):
             sub = vel[d].data[tuple(idx)]
             mask = self.projection.inflow[face].reshape(sub.shape)
             sub[mask] = sign * speed
-        vel.update_ghosts()
 
     def _kinetic_energy(self, g, vel, hw):
         uc = vel.cell_centered()

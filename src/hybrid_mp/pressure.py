@@ -123,22 +123,8 @@ def face_coefficients(grid, phi, rho_water, rho_air, method="ghost-fluid"):
         raise UsageError(f"phi has shape {a.shape}; expected the ghosted cell shape {cl.array_shape}")
     out = []
     for d in range(grid.dim):
-        fl = grid.faces[d]
-        ax = 2 - d
-        pad = [(0, 0)] * 3
-        pad[ax] = (1, 1)
-        p = np.pad(a, pad, mode="edge")  # padded index = cell local index + 1
-        off = fl.ghost_start[d] - cl.ghost_start[d]  # face local a <-> lower cell local a+off-1
-        n = fl.ghost_shape[d]
-        lo = [slice(None)] * 3
-        hi = [slice(None)] * 3
-        lo[ax] = slice(off, off + n)
-        hi[ax] = slice(off + 1, off + n + 1)
-        for e in range(3):
-            if e != d:
-                assert fl.ghost_start[e] == cl.ghost_start[e] and fl.ghost_shape[e] == cl.ghost_shape[e]
-        pl, pr = p[tuple(lo)], p[tuple(hi)]
-        assert pl.shape == fl.array_shape, (pl.shape, fl.array_shape)
+        pl, pr = grid.cells_beside_faces(a, d)
+        assert pl.shape == grid.faces[d].array_shape, (pl.shape, grid.faces[d].array_shape)
         if method == "ghost-fluid":
             den = np.abs(pl) + np.abs(pr)
             wet = np.maximum(-pl, 0.0) + np.maximum(-pr, 0.0)
