@@ -1,7 +1,6 @@
 """Checkpoints: write on N ranks, read on M, identical to the bit; errors are one-line UsageErrors."""
 
 import hashlib
-import sys
 from pathlib import Path
 
 import numpy as np

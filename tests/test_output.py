@@ -2,7 +2,6 @@
 "XDMF Reader") and through h5py, on 1 rank in-process and on 2 ranks under mpirun."""
 
 import shutil
-import sys
 from pathlib import Path
 
 import numpy as np

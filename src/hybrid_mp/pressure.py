@@ -247,7 +247,7 @@ class Projection:
 
     def _build_pattern(self):
         """Row and column index arrays (ghosted local numbering of the star DMDA), once."""
-        g, star, cl = self.grid, self.star, self.grid.cells
+        g, star = self.grid, self.star
         dim = g.dim
         sgx, sgy, _ = star.ghost_shape
         own = star.own_shape
@@ -333,7 +333,6 @@ class Projection:
         owned cells."""
         g = self.grid
         cl, fl = g.cells, g.faces[d]
-        ax = 2 - d
         lo, hi = [], []
         for e in range(3):
             start = cl.own_start[e] - fl.ghost_start[e]

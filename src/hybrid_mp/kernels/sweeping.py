@@ -191,11 +191,8 @@ def crossing_shift(phi0, u, ox, oy, oz, nx, ny, nz, dim, active, fa):
                 if fa > 0 and active[bk, bj, bi] == 0:
                     continue
                 for kk in range(max(oz, bk * F), min(oz + nz, (bk + 1) * F)):
-                    k = kk - oz
                     for jj in range(max(oy, bj * F), min(oy + ny, (bj + 1) * F)):
-                        j = jj - oy
                         for ii in range(max(ox, bi * F), min(ox + nx, (bi + 1) * F)):
-                            i = ii - ox
                             p0 = phi0[kk, jj, ii]
                             p1 = u[kk, jj, ii]
                             for axis in range(dim):
