@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hybrid_mp.errors import UsageError
+from hybrid_mp.kernels import ghosts as _ghosts
 from hybrid_mp.stack import petsc
 
 AXES = "xyz"
@@ -92,6 +93,8 @@ class Grid:
         self.n = tuple(int(v) for v in n) + (1,) * (3 - dim)  # cells per axis (x, y, z)
         self.comm = PETSc.COMM_WORLD.tompi4py()
         self._boundary = tuple("periodic" if p else "ghosted" for p in self.periodic)
+        # whether ghost refreshes need PETSc (inter-rank or periodic ghosts); else only walls
+        self.petsc_ghosts = self.comm.size > 1 or any(self.periodic)
 
         cell_da = PETSc.DMDA().create(
             dim=dim, dof=1, sizes=self.n[:dim], proc_sizes=proc_sizes,
@@ -252,13 +255,24 @@ class Field:
                 if rule not in self.RULES:
                     raise ValueError(f"ghost rule {rule!r}; allowed: {', '.join(self.RULES)}")
         self._bc = sides
+        self._planes = None
 
     def update_ghosts(self):
-        self.layout.da.localToLocal(self.local, self.local)
+        if self.grid.petsc_ghosts:  # one rank, no periodic axis: no ghost comes from PETSc
+            self.layout.da.localToLocal(self.local, self.local)
         self.fill_wall_ghosts()
 
     def fill_wall_ghosts(self):
+        for ax, (dst, src, sign) in self._wall_planes():
+            _ghosts.fill_planes(self.data, ax, dst, src, sign)
+
+    def _wall_planes(self):
+        """The wall-mirror plane copies per numpy axis, in order: (axis, (dst, src, sign)),
+        src = -1 for a plane set to zero (cached per ghost rule)."""
+        if self._planes is not None:
+            return self._planes
         lay, g = self.layout, self.grid
+        out = []
         for d in range(g.dim):
             if g.periodic[d]:
                 continue
@@ -269,7 +283,8 @@ class Field:
             # local index of the boundary point (first / last global point) and the direction
             # pointing out of the domain
             edges = (-lay.ghost_start[d], n_global - 1 - lay.ghost_start[d])
-            for side, out in ((0, -1), (1, +1)):
+            ops = []
+            for side, out_dir in ((0, -1), (1, +1)):
                 if ghosts[side] <= 0:
                     continue
                 rule, edge = self.bc[d][side], edges[side]
@@ -277,11 +292,17 @@ class Field:
                     if rule == "copy":
                         src, sign = edge, 1.0
                     else:
-                        src = edge - out * k if on_face else edge - out * (k - 1)
+                        src = edge - out_dir * k if on_face else edge - out_dir * (k - 1)
                         sign = -1.0 if rule == "odd" else 1.0
-                    _copy_plane(self.data, ax, edge + out * k, src, sign)
+                    ops.append((edge + out_dir * k, src, sign))
                 if on_face and rule == "odd":
-                    _set_plane(self.data, ax, edge, 0.0)
+                    ops.append((edge, -1, 0.0))
+            if ops:
+                dst, src, sign = zip(*ops)
+                out.append((ax, (np.array(dst, dtype=np.int64), np.array(src, dtype=np.int64),
+                                 np.array(sign, dtype=float))))
+        self._planes = out
+        return out
 
     def to_global(self):
         """A global PETSc Vec holding the owned values (for solvers and reductions)."""
@@ -293,19 +314,6 @@ class Field:
         """Global sum of `values` (default: the owned data)."""
         local = float(np.sum(self.owned if values is None else values))
         return self.grid.comm.allreduce(local)
-
-
-def _copy_plane(a, axis, dst, src, sign):
-    idx_d = [slice(None)] * 3
-    idx_s = [slice(None)] * 3
-    idx_d[axis], idx_s[axis] = dst, src
-    a[tuple(idx_d)] = sign * a[tuple(idx_s)]
-
-
-def _set_plane(a, axis, index, value):
-    idx = [slice(None)] * 3
-    idx[axis] = index
-    a[tuple(idx)] = value
 
 
 class MACVelocity:
