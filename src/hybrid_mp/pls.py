@@ -87,6 +87,7 @@ class ParticleLevelSet(LevelSet):
         self.seed_band = ls["seed_band"]
         self.rmin_cells, self.rmax_cells = ls["radius_min"], ls["radius_max"]
         self._escaped_total = 0
+        self._phip = self._phim = None  # phi+ / phi- of the corrections (reused)
 
     # -- setup / restart -------------------------------------------------------------------
     def setup(self, state, restart=False):
@@ -153,7 +154,8 @@ class ParticleLevelSet(LevelSet):
         if self._add_inflow_water(state, t_new):
             phi.update_ghosts()
             self._drop_air_in_inflow(state.grid, t_new)
-        ghosts = self.markers.ghosts(2.0 * g.h)
+        # other ranks' markers near the block (none on one rank without periodic axes)
+        ghosts = self.markers.ghosts(2.0 * g.h) if g.petsc_ghosts else None
         corrected = self._correct(phi, ghosts)
         clock("correct")
         reinit = self.reinit_every and (state.step + 1) % self.reinit_every == 0
@@ -181,18 +183,58 @@ class ParticleLevelSet(LevelSet):
         self._figures["reinit"] = int(bool(reinit))
 
     def _correct(self, phi, ghosts):
-        """One error correction of phi from own and ghost escaped markers (returns local count)."""
-        m = self.markers
-        phip, phim = phi.data.copy(), phi.data.copy()
-        used = K.correct(phi.data, self.org, phi.grid.h, phi.grid.dim, self.own, m.positions,
-                         m["sign"], m["radius"], m.count, phip, phim)
-        if ghosts.count:
-            used += K.correct(phi.data, self.org, phi.grid.h, phi.grid.dim, self.own,
-                              ghosts.positions, ghosts["sign"], ghosts["radius"], ghosts.count,
+        """One error correction of phi from own and ghost escaped markers (returns local count).
+
+        Only the owned cells of the escaped markers' interpolation stencils can change: the
+        markers' phi is sampled (`kernels.pls.sample_phi`), phi+ / phi- start as phi on the
+        stencil cells of the escaped ones (sign phi(x_p) < -radius), `kernels.pls.correct`
+        (given only those markers) updates them there and they are merged there. The result
+        is that of the whole-array correction; the cost follows the markers, not the grid."""
+        g, d = phi.grid, phi.data
+        if self._phip is None or self._phip.shape != d.shape:
+            self._phip, self._phim = np.empty_like(d), np.empty_like(d)
+        phip, phim = self._phip, self._phim
+        sets, cells = [], []
+        for s in (self.markers, ghosts):
+            if s is None or not s.count:
+                continue
+            v = np.empty(s.count)
+            K.sample_phi(d, self.org, g.h, s.positions, s.count, v)
+            esc = np.flatnonzero(s["sign"] * v < -s["radius"])
+            if esc.size:
+                pos = np.ascontiguousarray(s.positions[esc])
+                sets.append((pos, s["sign"][esc], s["radius"][esc]))
+                cells.append(self._stencil_cells(pos, g))
+        if not sets:
+            phi.update_ghosts()
+            return 0
+        idx = np.unique(np.concatenate(cells))
+        phip.flat[idx] = phim.flat[idx] = d.flat[idx]
+        used = 0
+        for pos, sign, radius in sets:
+            used += K.correct(d, self.org, g.h, g.dim, self.own, pos, sign, radius, len(pos),
                               phip, phim)
-        K.merge(phi.data, phip, phim, self.own)
+        a, b = phip.flat[idx], phim.flat[idx]
+        d.flat[idx] = np.where(np.abs(a) <= np.abs(b), a, b)  # `kernels.pls.merge`
         phi.update_ghosts()
         return int(used)
+
+    def _stencil_cells(self, pos, g):
+        """Flat indices (into the ghosted array) of the owned cells of the 2^d interpolation
+        stencils at pos, as `kernels.pls.correct` finds them."""
+        nz, ny, nx = self._phip.shape
+        base = [np.floor((pos[:, e] - self.org[e]) / g.h).astype(np.int64) for e in range(g.dim)]
+        if g.dim == 2:
+            base.append(np.zeros(len(pos), dtype=np.int64))
+        out = []
+        for dk in range(2 if g.dim == 3 else 1):
+            for dj in range(2):
+                for di in range(2):
+                    i, j, k = base[0] + di, base[1] + dj, base[2] + dk
+                    ok = ((i >= self.own[0]) & (i < self.own[1]) & (j >= self.own[2])
+                          & (j < self.own[3]) & (k >= self.own[4]) & (k < self.own[5]))
+                    out.append(((k * ny + j) * nx + i)[ok])
+        return np.concatenate(out)
 
     def _hand_over(self, state, vel, t):
         """Take out markers still escaped; adjust the radii of the others. Collective."""
