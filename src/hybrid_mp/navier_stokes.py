@@ -100,6 +100,12 @@ class TwoPhaseFlow(Stage):
                                                "solve_s", "kinetic_energy")}
         self._figures["dt_limit"] = ""
 
+    def restore(self, state, particle_sets):
+        """After a checkpoint was read: the pressure solve's warm start (the previous
+        solution, `Projection.x`) is the restored pressure, as in the uninterrupted run."""
+        p = self.projection
+        p.x.getArray()[...] = p.pressure.owned.ravel()
+
     def _inflow_patch(self, g):
         """{face: boolean mask over the face's owned plane of face points} of the inflow patch."""
         if not self.inflow:
