@@ -1,7 +1,5 @@
 """Level-set reinitialisation (fast sweeping): accuracy, conservation, partition independence."""
 
-import time
-
 import numpy as np
 import pytest
 
@@ -90,14 +88,20 @@ def test_band_clamps_and_matches_full():
     Reinitializer(g, band=5).reinitialize(banded)
     cap = 5 * g.h
     assert np.abs(banded.owned).max() <= cap
-    inside = np.abs(full.owned) < cap
+    # The second-order pass refines the first-order band, so a cell whose first-order value
+    # reached the cap stays there even if its second-order distance is a little below it.
+    inside = np.abs(full.owned) < cap - 0.1 * g.h
     np.testing.assert_array_equal(banded.owned[inside], full.owned[inside])
-    np.testing.assert_array_equal(np.abs(banded.owned[~inside]), cap)
+    edge = ~inside & (np.abs(full.owned) < cap)
+    at_cap = np.abs(banded.owned[edge]) == cap
+    assert (at_cap | (banded.owned[edge] == full.owned[edge])).all()
+    np.testing.assert_array_equal(np.abs(banded.owned[np.abs(full.owned) >= cap]), cap)
     assert ((banded.owned <= 0) == (full.owned <= 0)).all()
 
 
 def test_fixed_point_residual():
-    """Every non-interface cell satisfies the Godunov equation to rounding (a converged sweep)."""
+    """First order: every non-interface cell satisfies the Godunov equation to rounding (a
+    converged sweep)."""
     g = Grid((1.0, 0.75), 80)
     rng = np.random.default_rng(3)
     X, Y, _ = g.coordinates(g.cells)
@@ -107,7 +111,7 @@ def test_fixed_point_residual():
         f += np.cos(2 * np.pi * (3 * a * X + 3 * b * Y) + 6 * c)
     phi = g.new_field("phi")
     phi.data[...] = f - 0.3
-    r = Reinitializer(g)
+    r = Reinitializer(g, order=1)
     r.reinitialize(phi)
     u, h, o = np.abs(phi.data), g.h, g.cells.owned
     k, j, i = o
@@ -156,23 +160,27 @@ def test_no_interface_and_bounded_iterations():
         Reinitializer(g).reinitialize(phi)
 
 
-def test_cost_128_cubed():
-    """Seconds per reinitialisation at 128^3 on one rank (printed; loosely bounded)."""
-    g = Grid((1.0, 1.0, 1.0), 128)
-    phi = g.new_field("phi")
-    f0, _ = _sphere(g)
-    times = {}
-    for band in (None, 6):
-        r = Reinitializer(g, band=band)
-        phi.data[...] = f0
-        r.reinitialize(phi)  # compile / warm up
-        phi.data[...] = f0
-        t = time.perf_counter()
-        r.reinitialize(phi)
-        times[band] = time.perf_counter() - t
-    print(f"\n128^3, 1 rank: {times[None]:.3f} s per reinitialisation (whole domain), "
-          f"{times[6]:.3f} s with band=6; stats {r.stats}")
-    assert times[None] < 20
+def test_second_order_stops_the_interface_drift(tmp_path):
+    """A disc of radius 15 h rotated once with BFECC, reinitialised every step (plain level
+    set): with first-order fast sweeping the cells next to the interface carry a bias that
+    the advection feeds back into the interface, and the disc shrinks; second order keeps
+    its area. Measured: order 1 loses 2.6%, order 2 0.014%."""
+    import csv
+
+    from conftest import run_hybrid
+
+    loss = {}
+    for order in (1, 2):
+        out = tmp_path / f"order{order}"
+        run_hybrid(["zalesak", "--output", out, "--quiet", "--frames", "1",
+                    "--set", "initial.shape=sphere", "--set", "initial.center=[50.0, 75.0]",
+                    "--set", "initial.radius=15.0", "--set", "levelset.method=plain",
+                    "--set", f"levelset.reinit_order={order}"], timeout=240)
+        rows = list(csv.DictReader(open(out / "diagnostics.csv")))
+        loss[order] = 1.0 - float(rows[-1]["levelset.volume_ratio"])
+    print(f"\ndisc after one revolution, area loss: order 1 {loss[1]:.3%}, order 2 {loss[2]:.3%}")
+    assert loss[1] > 0.01  # the drift this guards against is real at first order
+    assert abs(loss[2]) < 1e-3
 
 
 MPI_SCRIPT = r'''

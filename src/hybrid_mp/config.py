@@ -198,6 +198,10 @@ def base_schema():
                                   "on the wrong side leaves the level set (air markers become "
                                   "escaped bubbles)", low=0.0),
             "reinit_every": Param(1, "int", "reinitialise phi every N steps (0: never)", low=0),
+            "reinit_order": Param(2, "int", "order of the reinitialisation's upwind scheme "
+                                  "(1: first-order fast sweeping; 2: refined to second order "
+                                  "near the interface, which stops the interface drift)",
+                                  low=1, high=2),
             "reinit_band": Param(8.0, "float", "distances needed within this many cells of the "
                                  "interface; |phi| is clamped beyond (0: whole domain)", low=0.0),
         },

@@ -131,7 +131,8 @@ class LevelSet(Stage):
         grid = self.grid
         self.advector = Advector(grid, self.config["advection"]["scheme"],
                                  self.config["advection"]["limiter"])
-        self.reinit = Reinitializer(grid, band=self.band)
+        self.reinit = Reinitializer(grid, band=self.band,
+                                    order=self.config["levelset"]["reinit_order"])
         state.fields[self.phi_key] = phi = grid.new_field(self.phi_key)
         if self.refinement is not None:
             state.fields["phi"] = state.grid.new_field("phi")

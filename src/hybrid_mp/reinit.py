@@ -19,11 +19,23 @@ Method
   face neighbours only, after a ghost refresh, so it is identical on any partition.
 - Every other cell starts at sign * inf (sign * band * h with a band) and is min-updated by the
   Godunov upwind discretisation of |grad phi| = 1, in 2^d Gauss-Seidel sweep orders.
+- Second order (order=2, the default; levelset.reinit_order): the first-order fixed point is
+  then refined by Gauss-Seidel sweeps of the second-order upwind scheme of Zhang, Zhao and
+  Qian (2006), one-sided differences (3 u - 4 u_1 + u_2) / 2h where the upwind pair is
+  monotone, within SECOND_ORDER_BAND cells of the interface, until no value moves by more
+  than tol * h (about two rounds). Its differences reach across the interface (signed
+  values), so the cells next to the interface cells take their distance from the held
+  interface values to second order. Why: with first order only, those cells carry an
+  O(h^2 kappa) bias that the next advection interpolates into the interface, a drift that
+  builds up step after step: a disc of radius 15 h rotated once with BFECC and
+  reinitialisation every step lost 2.6% of its area (0.18 h of radius); with second order
+  it keeps it to 0.01%, and Zalesak's disk loses 0.13% instead of 2.9%.
 - Parallel: each rank sweeps its owned block with ghosts as boundary data, then the ghosts are
-  exchanged (Field.update_ghosts), until the global largest decrease is <= tol * h. The update
-  is monotone and upwind (a value only depends on smaller neighbours), so the iteration reaches
-  the unique discrete fixed point, which does not depend on the partition: 1-rank and n-rank
-  results agree to rounding. Walls are Neumann through the mirrored ghosts; periodic axes work
+  exchanged (Field.update_ghosts), until the global largest decrease is <= tol * h. The
+  first-order update is monotone and upwind (a value only depends on smaller neighbours), so
+  the iteration reaches the unique discrete fixed point, which does not depend on the
+  partition: 1-rank and n-rank results agree to rounding; the second-order sweeps are
+  converged to tol * h. Walls are Neumann through the mirrored ghosts; periodic axes work
   through the periodic ghosts (information crosses a seam once per exchange).
 - With a band, the result is min(band * h, distance) in magnitude: cells beyond the band stay
   clamped at +-band * h.
@@ -42,7 +54,9 @@ class Reinitializer:
 
     band: distances are only needed within band * h of the interface; |phi| is clamped to
     band * h beyond it (None: the whole domain). tol: stop when no owned value anywhere moved
-    by more than tol * h in one round of sweeps. max_iterations bounds the rounds (sweeps plus
+    by more than tol * h in one round of sweeps. order: 1 (first-order Godunov fast sweeping)
+    or 2 (then second-order sweeps near the interface; needs ghost width >= 2). max_iterations
+    bounds the rounds (sweeps plus
     exchange); running out raises SolverError on every rank.
 
     stats after a call: "iterations" (rounds), "sweeps" (2^d per round), "exchanges" (ghost
@@ -51,7 +65,12 @@ class Reinitializer:
     in length units, of a linear zero crossing between face neighbours (input vs output).
     """
 
-    def __init__(self, grid, band=None, tol=1e-12, max_iterations=None):
+    # Second-order sweeps run within this many cells of the interface (the whole band of the
+    # level-set stage, 8 cells by default); farther, first order from the refined values
+    # (the second-order sweeps converge slowly far from the interface, where nothing needs them).
+    SECOND_ORDER_BAND = 8
+
+    def __init__(self, grid, band=None, tol=1e-12, max_iterations=None, order=2):
         if band is not None and not band > 0:
             raise UsageError(f"reinitialisation band = {band!r}; allowed: a number > 0 or none")
         if not tol >= 0:
@@ -67,8 +86,42 @@ class Reinitializer:
             # periodic seam) a characteristic crosses can add one. This is a generous bound.
             max_iterations = 20 + 4 * sum(grid.proc_sizes) + 2 * sum(grid.periodic)
         self.max_iterations = int(max_iterations)
+        if order not in (1, 2):
+            raise UsageError(f"reinitialisation order = {order!r}; allowed: 1, 2")
+        if order == 2 and grid.ghost < 2:
+            raise UsageError("second-order reinitialisation needs a grid ghost width >= 2")
+        self.order = int(order)
+
         self.stats = {"sweeps": 0, "exchanges": 0, "max_shift": 0.0, "iterations": 0,
                       "interface_cells": 0}
+
+    def _sweeps(self, phi, fixed, mask, fa, rows, order, limit, key, first=sweeping.NO_MASK_F):
+        """Rounds of 2^d sweeps of the given order, each followed by a ghost refresh, until no
+        value moved by more than tol * h (collective); SolverError when max_iterations run
+        out. First order min-updates every non-fixed cell; second order refines the cells
+        with |phi| < limit of a converged first-order distance `first` (about two rounds,
+        upwind decided by `first`). The rounds
+        are counted in stats[key]."""
+        from mpi4py import MPI
+
+        g = self.grid
+        ox, oy, oz, nx, ny, nz = self._dims(phi.layout)
+        for it in range(1, self.max_iterations + 1):
+            change = sweeping.sweep(phi.data, fixed, ox, oy, oz, nx, ny, nz, g.dim, g.h, mask,
+                                    fa, rows, order, limit, first)
+            phi.update_ghosts()
+            change = g.comm.allreduce(float(change), op=MPI.MAX)
+            if change <= self.tol * g.h:
+                break
+        else:
+            raise SolverError(
+                f"reinitialisation of {phi.name!r} (order {order}) did not converge in "
+                f"{self.max_iterations} rounds of sweeps (last change {change / g.h:.3g} h > "
+                f"tol {self.tol:g} h)")
+        st = self.stats
+        st["sweeps"] += it << g.dim
+        st["exchanges"] += it
+        st[key] = it
 
     def _buffer(self, name, shape, dtype):
         """A reused scratch array (uninitialised; the kernels write what they read)."""
@@ -146,25 +199,24 @@ class Reinitializer:
             sweeping.copy_active(out, phi.data, ox, oy, oz, nx, ny, nz, mask, fa)
         phi.update_ghosts()
         exchanges += 1
-        threshold = self.tol * h
-        sweeps = 0
-        converged = False
-        for it in range(1, self.max_iterations + 1):
-            change = sweeping.sweep(phi.data, fixed, ox, oy, oz, nx, ny, nz, dim, h, mask, fa,
-                                    rows)
-            sweeps += 1 << dim
-            phi.update_ghosts()
-            exchanges += 1
-            change = comm.allreduce(float(change), op=MPI.MAX)
-            if change <= threshold:
-                converged = True
-                break
-        self.stats.update(sweeps=sweeps, exchanges=exchanges, iterations=it)
-        if not converged:
-            raise SolverError(
-                f"reinitialisation of {phi.name!r} did not converge in {self.max_iterations} "
-                f"rounds of sweeps (last change {change / h:.3g} h > tol {self.tol:g} h)"
-            )
+        self.stats["exchanges"] = exchanges
+        self._sweeps(phi, fixed, mask, fa, rows, 1, self.cap, "iterations")
+        if self.order == 2:
+            near = min(self.cap, self.SECOND_ORDER_BAND * h)
+            first = self._buffer("first", phi.data.shape, phi.data.dtype)
+            if fa == 0:
+                first[...] = phi.data
+            else:
+                gz, gy, gx = phi.data.shape
+                sweeping.copy_active(phi.data, first, 0, 0, 0, gx, gy, gz, mask, fa)
+            self._sweeps(phi, fixed, mask, fa, rows, 2, near, "iterations2", first)
+            if near < self.cap:
+                # beyond the second-order band: first order again, from the refined values
+                sweeping.hold_near(phi.data, fixed, ox, oy, oz, nx, ny, nz, near, self.cap,
+                                   mask, fa)
+                phi.update_ghosts()
+                self.stats["exchanges"] += 1
+                self._sweeps(phi, fixed, mask, fa, rows, 1, self.cap, "iterations_far")
         shift = sweeping.crossing_shift(phi0, phi.data, ox, oy, oz, nx, ny, nz, dim, mask, fa)
         self.stats["max_shift"] = comm.allreduce(float(shift), op=MPI.MAX) * h
         return phi

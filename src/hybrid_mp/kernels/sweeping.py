@@ -28,6 +28,7 @@ TINY = 5e-324
 
 NO_MASK = np.zeros((1, 1, 1), dtype=np.uint8)  # with fa = 0: no mask
 NO_ROWS = np.zeros((1, 1), dtype=np.uint8)
+NO_MASK_F = np.zeros((1, 1, 1))  # order 1: no first-order copy
 
 
 @jit
@@ -125,13 +126,111 @@ def godunov(a, b, c, h):
 
 
 @jit
-def sweep(u, fixed, ox, oy, oz, nx, ny, nz, dim, h, active, fa, rows):
-    """The 2^dim Gauss-Seidel sweeps over the owned block, min-updating non-fixed cells in place.
+def _side(a1, a2, second):
+    """One axis side of the second-order update: (upwind value, spacing). a1, a2: the
+    neighbour and the next one times the cell's sign (a cell across the interface counts
+    negative). Second order, (3 w - 4 a1 + a2) / 2h,
+    is the first-order form with value (4 a1 - a2) / 3 and spacing 2h / 3; it needs a2 <= a1
+    (a monotone upwind pair)."""
+    if second and a2 <= a1:
+        return (4.0 * a1 - a2) / 3.0, 2.0 / 3.0
+    return a1, 1.0
+
+
+@jit
+def _solve(a, sp, n, h):
+    """Smallest-first Godunov solve of sum_d ((w - a_d) / (sp_d h))^2 = 1 over the n axes
+    (a, sp sorted by a in place); returns w."""
+    for x in range(1, n):  # insertion sort, n <= 3
+        y = x
+        while y > 0 and a[y - 1] > a[y]:
+            a[y - 1], a[y] = a[y], a[y - 1]
+            sp[y - 1], sp[y] = sp[y], sp[y - 1]
+            y -= 1
+    w = a[0] + sp[0] * h
+    A = 0.0
+    B = 0.0
+    C = -1.0
+    for m in range(n):
+        if m > 0 and w <= a[m]:
+            break
+        q = 1.0 / (sp[m] * h) ** 2
+        A += q
+        B += a[m] * q
+        C += a[m] * a[m] * q
+        if m > 0:
+            w = (B + np.sqrt(max(B * B - A * C, 0.0))) / A
+    return w
+
+
+@jit
+def _update2(u, u1, kk, jj, ii, dim, h, a, sp):
+    """The second-order upwind value of |u| at a non-interface cell (Zhang, Zhao, Qian 2006:
+    one-sided second-order differences where the upwind pair is monotone, first order
+    elsewhere). Differences reach two cells, across the interface too, where the signed
+    values carry the crossing: so the cells next to the interface cells get their distance
+    from the interface cells' values to second order, not first.
+
+    Upwind is decided by the first-order distance u1, not by u: a neighbour counts only if
+    its |u1| is smaller than the cell's (the next one only if smaller still). That fixes the
+    dependency graph (acyclic, the first-order characteristics), so the sweeps reach one
+    fixed point exactly, on any partition; deciding by the changing u let cells where
+    characteristics meet flip between two values from one sweep order to the next. Per axis
+    the Godunov Hamiltonian takes the side with the larger slope (w - a) / sp at the
+    solution w: the side is guessed, w solved, and the choice checked."""
+    s = -1.0 if u[kk, jj, ii] <= 0.0 else 1.0
+    w1 = abs(u1[kk, jj, ii])
+    cand = np.empty((3, 4))  # per axis: lower side (a, sp), upper side (a, sp)
+    for axis in range(dim):
+        for side in range(2):
+            d = 1 if side else -1
+            if axis == 0:
+                n1, n2 = u[kk, jj, ii + d], u[kk, jj, ii + 2 * d]
+                f1, f2 = u1[kk, jj, ii + d], u1[kk, jj, ii + 2 * d]
+            elif axis == 1:
+                n1, n2 = u[kk, jj + d, ii], u[kk, jj + 2 * d, ii]
+                f1, f2 = u1[kk, jj + d, ii], u1[kk, jj + 2 * d, ii]
+            else:
+                n1, n2 = u[kk + d, jj, ii], u[kk + 2 * d, jj, ii]
+                f1, f2 = u1[kk + d, jj, ii], u1[kk + 2 * d, jj, ii]
+            if s * f1 < w1:  # upwind by first order (a cell across the interface too)
+                av, spv = _side(s * n1, s * n2, s * f2 < s * f1)
+            else:
+                av, spv = INF, 1.0
+            cand[axis, 2 * side] = av
+            cand[axis, 2 * side + 1] = spv
+    w = INF
+    for rep in range(3):
+        for axis in range(dim):
+            lo, lsp, hi, hsp = cand[axis, 0], cand[axis, 1], cand[axis, 2], cand[axis, 3]
+            if w == INF:
+                upper = hi + hsp * h < lo + lsp * h  # first guess: the smaller 1D solution
+            else:
+                upper = (w - hi) / hsp > (w - lo) / lsp
+            a[axis], sp[axis] = (hi, hsp) if upper else (lo, lsp)
+        new = _solve(a, sp, dim, h)
+        if new == w:
+            break
+        w = new
+    return w
+
+
+@jit
+def sweep(u, fixed, ox, oy, oz, nx, ny, nz, dim, h, active, fa, rows, order=1, limit=INF,
+          u1=NO_MASK_F):
+    """The 2^dim Gauss-Seidel sweeps over the owned block, updating non-fixed cells in place.
     With a mask, rows[kk // fa, jj // fa] = 0 skips rows of blocks without an active block.
 
-    Ghost values are boundary data (wall ghosts are mirrors: a Neumann wall never lowers a
-    value). Returns the largest decrease of |u| (inf when a cell first becomes finite).
+    order 1: min-update by the first-order Godunov scheme (monotone: reaches the unique fixed
+    point from sign * inf). order 2: replace |u| by the second-order upwind value
+    (`_update2`; needs ghost width >= 2 and u1, a copy of the converged first-order u with
+    valid ghosts, which u also starts from), at most limit (the band's cap), in the cells
+    with |u1| < limit. Ghost values are boundary data (wall ghosts are mirrors: a Neumann wall
+    never lowers a value). Returns the largest change of |u| (inf when a cell first becomes
+    finite).
     """
+    a2 = np.empty(3)
+    sp2 = np.empty(3)
     change = 0.0
     F = fa if fa > 0 else nx  # cells per block along x (one block when fa = 0)
     nb = nx // F
@@ -158,6 +257,14 @@ def sweep(u, fixed, ox, oy, oz, nx, ny, nz, dim, h, active, fa, rows):
                         ii = i + ox
                         v = u[kk, jj, ii]
                         old = abs(v)
+                        if order == 2:
+                            if abs(u1[kk, jj, ii]) < limit:  # decided by u1: fixed set
+                                new = min(_update2(u, u1, kk, jj, ii, dim, h, a2, sp2), limit)
+                                d = abs(new - old)
+                                if d > change:
+                                    change = d
+                                u[kk, jj, ii] = -new if v <= 0.0 else new
+                            continue
                         a = min(abs(u[kk, jj, ii - 1]), abs(u[kk, jj, ii + 1]))
                         b = min(abs(u[kk, jj - 1, ii]), abs(u[kk, jj + 1, ii]))
                         if dim == 3:
@@ -172,6 +279,27 @@ def sweep(u, fixed, ox, oy, oz, nx, ny, nz, dim, h, active, fa, rows):
                                 change = old - new
                             u[kk, jj, ii] = -new if v <= 0.0 else new
     return change
+
+
+@jit
+def hold_near(u, fixed, ox, oy, oz, nx, ny, nz, near, cap, active, fa):
+    """Cells with |u| < near become fixed (held); the others restart at sign * cap for a
+    first-order pass from the held ones (owned cells of active blocks)."""
+    F = fa if fa > 0 else (1 << 40)  # one block covers the box when fa = 0
+    for bk in range(oz // F, (oz + nz - 1) // F + 1):
+        for bj in range(oy // F, (oy + ny - 1) // F + 1):
+            for bi in range(ox // F, (ox + nx - 1) // F + 1):
+                if fa > 0 and active[bk, bj, bi] == 0:
+                    continue
+                for kk in range(max(oz, bk * F), min(oz + nz, (bk + 1) * F)):
+                    for jj in range(max(oy, bj * F), min(oy + ny, (bj + 1) * F)):
+                        for ii in range(max(ox, bi * F), min(ox + nx, (bi + 1) * F)):
+                            v = u[kk, jj, ii]
+                            if abs(v) < near:
+                                fixed[kk - oz, jj - oy, ii - ox] = 1
+                            elif not fixed[kk - oz, jj - oy, ii - ox]:
+                                u[kk, jj, ii] = -cap if v <= 0.0 else cap
+    return 0
 
 
 @jit
