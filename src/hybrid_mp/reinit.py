@@ -95,33 +95,62 @@ class Reinitializer:
         self.stats = {"sweeps": 0, "exchanges": 0, "max_shift": 0.0, "iterations": 0,
                       "interface_cells": 0}
 
-    def _sweeps(self, phi, fixed, mask, fa, rows, order, limit, key, first=sweeping.NO_MASK_F):
-        """Rounds of 2^d sweeps of the given order, each followed by a ghost refresh, until no
-        value moved by more than tol * h (collective); SolverError when max_iterations run
-        out. First order min-updates every non-fixed cell; second order refines the cells
-        with |phi| < limit of a converged first-order distance `first` (about two rounds,
-        upwind decided by `first`). The rounds
-        are counted in stats[key]."""
+    def _sweeps(self, phi, fixed, mask, fa, rows, key):
+        """Rounds of 2^d first-order sweeps, each followed by a ghost refresh, until no value
+        moved by more than tol * h (collective), counted in stats[key]; SolverError when
+        max_iterations run out."""
         from mpi4py import MPI
 
         g = self.grid
         ox, oy, oz, nx, ny, nz = self._dims(phi.layout)
         for it in range(1, self.max_iterations + 1):
             change = sweeping.sweep(phi.data, fixed, ox, oy, oz, nx, ny, nz, g.dim, g.h, mask,
-                                    fa, rows, order, limit, first)
+                                    fa, rows)
             phi.update_ghosts()
             change = g.comm.allreduce(float(change), op=MPI.MAX)
             if change <= self.tol * g.h:
                 break
         else:
             raise SolverError(
-                f"reinitialisation of {phi.name!r} (order {order}) did not converge in "
+                f"reinitialisation of {phi.name!r} did not converge in "
                 f"{self.max_iterations} rounds of sweeps (last change {change / g.h:.3g} h > "
                 f"tol {self.tol:g} h)")
         st = self.stats
         st["sweeps"] += it << g.dim
         st["exchanges"] += it
         st[key] = it
+
+    def _second_order(self, phi, first, fixed, mask, fa, limit):
+        """Refine the converged first-order distance (copied in `first`, ghosts valid) to
+        second order in the cells with |first| < limit (collective). The cells are visited
+        in increasing |first|, the order of the upwind graph, so one pass is exact on a
+        block; passes repeat after each ghost refresh until no value moves by more than
+        tol * h (information from other ranks arrives one exchange per pass)."""
+        from mpi4py import MPI
+
+        g = self.grid
+        ox, oy, oz, nx, ny, nz = self._dims(phi.layout)
+        cells = self._buffer("cells", (nx * ny * nz, 3), np.int64)
+        keys = self._buffer("keys", (nx * ny * nz,), phi.data.dtype)
+        n = sweeping.second_order_cells(first, fixed, ox, oy, oz, nx, ny, nz, limit, mask, fa,
+                                        cells, keys)
+        order = np.argsort(keys[:n], kind="stable")
+        serial = g.comm.size == 1 and not any(g.periodic)
+        for it in range(1, self.max_iterations + 1):
+            change = sweeping.second_order_pass(phi.data, first, cells, order, g.dim, g.h,
+                                                limit)
+            phi.update_ghosts()
+            if serial:  # no ghost carries another block's values: one pass is the answer
+                break
+            change = g.comm.allreduce(float(change), op=MPI.MAX)
+            if it > 1 and change <= self.tol * g.h:
+                break
+        else:
+            raise SolverError(
+                f"second-order reinitialisation of {phi.name!r} did not converge in "
+                f"{self.max_iterations} passes (last change {change / g.h:.3g} h)")
+        self.stats["exchanges"] += it
+        self.stats["iterations2"] = it
 
     def _buffer(self, name, shape, dtype):
         """A reused scratch array (uninitialised; the kernels write what they read)."""
@@ -200,23 +229,23 @@ class Reinitializer:
         phi.update_ghosts()
         exchanges += 1
         self.stats["exchanges"] = exchanges
-        self._sweeps(phi, fixed, mask, fa, rows, 1, self.cap, "iterations")
+        self._sweeps(phi, fixed, mask, fa, rows, "iterations")
         if self.order == 2:
             near = min(self.cap, self.SECOND_ORDER_BAND * h)
+            # the whole array: cells beside the mask are read too (to decide upwind)
             first = self._buffer("first", phi.data.shape, phi.data.dtype)
-            if fa == 0:
-                first[...] = phi.data
-            else:
-                gz, gy, gx = phi.data.shape
-                sweeping.copy_active(phi.data, first, 0, 0, 0, gx, gy, gz, mask, fa)
-            self._sweeps(phi, fixed, mask, fa, rows, 2, near, "iterations2", first)
+            np.copyto(first, phi.data)
+            self._second_order(phi, first, fixed, mask, fa, near)
             if near < self.cap:
                 # beyond the second-order band: first order again, from the refined values
-                sweeping.hold_near(phi.data, fixed, ox, oy, oz, nx, ny, nz, near, self.cap,
-                                   mask, fa)
+                # (cells outside a mask hold +-cap, so they are left as they are)
+                own = phi.owned
+                fixed |= np.abs(own) < near
+                far = fixed == 0
+                own[far] = np.where(own[far] <= 0.0, -self.cap, self.cap)
                 phi.update_ghosts()
                 self.stats["exchanges"] += 1
-                self._sweeps(phi, fixed, mask, fa, rows, 1, self.cap, "iterations_far")
+                self._sweeps(phi, fixed, mask, fa, rows, "iterations_far")
         shift = sweeping.crossing_shift(phi0, phi.data, ox, oy, oz, nx, ny, nz, dim, mask, fa)
         self.stats["max_shift"] = comm.allreduce(float(shift), op=MPI.MAX) * h
         return phi

@@ -169,40 +169,63 @@ CASES = {"kinematic": kinematic, "hysing": hysing, "dam-break": dam_break,
          "bubble-3d": bubble_3d}
 
 
+def shape_error(sim):
+    """Global |H(phi_end) - H(phi_0)| summed over the level set's cells, relative to the
+    initial area/volume: the part of the shape that moved (0 when it returns exactly)."""
+    import numpy as np
+
+    from hybrid_mp.levelset import heaviside_water
+    from hybrid_mp.registry import initial_phi
+
+    stage = next(s for s in sim.stages if s.name == "levelset")
+    g, phi = stage.grid, sim.state.fields[stage.phi_key]
+    X, Y, Z = g.coordinates(g.cells, ghosted=False)
+    h0 = heaviside_water(np.broadcast_to(initial_phi(stage.config, X, Y, Z), phi.owned.shape), g.h)
+    h1 = heaviside_water(phi.owned, g.h)
+    moved, area = g.comm.allreduce(np.array([np.abs(h1 - h0).sum(), h0.sum()]))
+    return moved / area
+
+
 def pls(quick=False):
-    """Particle vs plain level set: area/volume of phi <= 0 at the end relative to the start.
+    """Particle vs plain level set: area/volume of phi <= 0 at the end relative to the start,
+    and the shape error (`shape_error`).
 
     zalesak after one revolution, vortex at T = 8, deformation at t = T (the shape returns,
-    so the exact ratio is 1); both advection schemes for zalesak. The last rows put the same
-    leaf grid on a base grid two levels coarser (grid.levels = 2: zalesak leaf 100 on base 25,
-    deformation leaf 64 on base 16); goal: within 1.5x of the uniform leaf grid's loss.
+    so the exact ratio is 1); both advection schemes for zalesak. The plain level set with
+    first-order reinitialisation is the foundation issue's baseline. The last rows put the
+    same leaf grid on a base grid two levels coarser (grid.levels = 2: zalesak leaf 100 on
+    base 25, deformation leaf 64 on base 16); goal: within 1.5x of the uniform leaf grid's loss.
     """
     res = {"zalesak": 50 if quick else 100, "vortex": 64 if quick else 128,
            "deformation": 32 if quick else 64}
-    cases = [("zalesak", m, s, 0) for s in ("semi-lagrangian", "bfecc") for m in ("plain", "particle")]
-    cases += [(sc, m, "bfecc", 0) for sc in ("vortex", "deformation") for m in ("plain", "particle")]
-    cases += [(sc, "particle", "bfecc", 2) for sc in ("zalesak", "deformation")]
+    variants = (("plain", 1), ("plain", 2), ("particle", 2))
+    cases = [("zalesak", m, s, 0, o) for s in ("semi-lagrangian", "bfecc") for m, o in variants]
+    cases += [(sc, m, "bfecc", 0, o) for sc in ("vortex", "deformation") for m, o in variants]
+    cases += [(sc, "particle", "bfecc", 2, 2) for sc in ("zalesak", "deformation")]
     rows = []
-    for scene, method, scheme, levels in cases:
+    for scene, method, scheme, levels, order in cases:
         base = res[scene] >> levels
         sets = [f"grid.resolution={base}", f"grid.levels={levels}", f"advection.scheme={scheme}",
-                f"levelset.method={method}", "output.frames=1"]
+                f"levelset.method={method}", f"levelset.reinit_order={order}", "output.frames=1"]
         outdir = os.path.join("output", "validation",
-                              f"pls-{scene}-{res[scene]}-{method}-{scheme}-L{levels}")
+                              f"pls-{scene}-{res[scene]}-{method}-{scheme}-L{levels}-o{order}")
         sim, wall = run_case(scene, sets, outdir)
         fig = sim.figures()
-        rows.append((scene, res[scene], base, method, scheme, sim.state.step,
-                     fig["levelset.volume_ratio"], fig.get("levelset.markers", 0), wall))
+        rows.append((scene, res[scene], base, method, order, scheme, sim.state.step,
+                     fig["levelset.volume_ratio"], shape_error(sim),
+                     fig.get("levelset.markers", 0), wall))
     if sim.state.grid.comm.rank == 0:
-        print("| scene | leaf cells | base cells | method | scheme | steps | final/initial | loss "
-              "| markers | wall s |")
-        print("|---|---|---|---|---|---|---|---|---|---|")
-        for scene, r, base, method, scheme, steps, ratio, markers, wall in rows:
-            print(f"| {scene} | {r} | {base} | {method} | {scheme} | {steps} | {ratio:.4f} | "
-                  f"{100 * (1 - ratio):+.2f}% | {markers} | {wall:.1f} |")
-        print("reference: the exact ratio is 1 (the shapes return); the plain rows are the "
-              "baseline; goals: zalesak < 1% and 10x below plain, deformation < 3%, coarser "
-              "base within 1.5x of the uniform leaf grid")
+        print("| scene | leaf cells | base cells | method | reinit order | scheme | steps | "
+              "final/initial | loss | shape error | markers | wall s |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+        for scene, r, base, method, order, scheme, steps, ratio, shape, markers, wall in rows:
+            print(f"| {scene} | {r} | {base} | {method} | {order} | {scheme} | {steps} | "
+                  f"{ratio:.4f} | {100 * (1 - ratio):+.2f}% | {100 * shape:.2f}% | {markers} | "
+                  f"{wall:.1f} |")
+        print("reference: the exact ratio is 1 and the exact shape error 0 (the shapes return); "
+              "the plain rows with reinit order 1 are the foundation baseline; goals: zalesak "
+              "< 1% and 10x below plain, deformation < 3%, coarser base within 1.5x of the "
+              "uniform leaf grid")
         sys.stdout.flush()
 
 

@@ -28,7 +28,6 @@ TINY = 5e-324
 
 NO_MASK = np.zeros((1, 1, 1), dtype=np.uint8)  # with fa = 0: no mask
 NO_ROWS = np.zeros((1, 1), dtype=np.uint8)
-NO_MASK_F = np.zeros((1, 1, 1))  # order 1: no first-order copy
 
 
 @jit
@@ -164,7 +163,7 @@ def _solve(a, sp, n, h):
 
 
 @jit
-def _update2(u, u1, kk, jj, ii, dim, h, a, sp):
+def _update2(u, u1, kk, jj, ii, dim, h, a, sp, cand):
     """The second-order upwind value of |u| at a non-interface cell (Zhang, Zhao, Qian 2006:
     one-sided second-order differences where the upwind pair is monotone, first order
     elsewhere). Differences reach two cells, across the interface too, where the signed
@@ -177,10 +176,10 @@ def _update2(u, u1, kk, jj, ii, dim, h, a, sp):
     fixed point exactly, on any partition; deciding by the changing u let cells where
     characteristics meet flip between two values from one sweep order to the next. Per axis
     the Godunov Hamiltonian takes the side with the larger slope (w - a) / sp at the
-    solution w: the side is guessed, w solved, and the choice checked."""
+    solution w: the side is guessed, w solved, and the choice checked. a, sp (3) and cand
+    (3, 4: per axis the lower and the upper side's value and spacing) are scratch."""
     s = -1.0 if u[kk, jj, ii] <= 0.0 else 1.0
     w1 = abs(u1[kk, jj, ii])
-    cand = np.empty((3, 4))  # per axis: lower side (a, sp), upper side (a, sp)
     for axis in range(dim):
         for side in range(2):
             d = 1 if side else -1
@@ -216,21 +215,13 @@ def _update2(u, u1, kk, jj, ii, dim, h, a, sp):
 
 
 @jit
-def sweep(u, fixed, ox, oy, oz, nx, ny, nz, dim, h, active, fa, rows, order=1, limit=INF,
-          u1=NO_MASK_F):
-    """The 2^dim Gauss-Seidel sweeps over the owned block, updating non-fixed cells in place.
+def sweep(u, fixed, ox, oy, oz, nx, ny, nz, dim, h, active, fa, rows):
+    """The 2^dim Gauss-Seidel sweeps over the owned block, min-updating non-fixed cells in place.
     With a mask, rows[kk // fa, jj // fa] = 0 skips rows of blocks without an active block.
 
-    order 1: min-update by the first-order Godunov scheme (monotone: reaches the unique fixed
-    point from sign * inf). order 2: replace |u| by the second-order upwind value
-    (`_update2`; needs ghost width >= 2 and u1, a copy of the converged first-order u with
-    valid ghosts, which u also starts from), at most limit (the band's cap), in the cells
-    with |u1| < limit. Ghost values are boundary data (wall ghosts are mirrors: a Neumann wall
-    never lowers a value). Returns the largest change of |u| (inf when a cell first becomes
-    finite).
+    Ghost values are boundary data (wall ghosts are mirrors: a Neumann wall never lowers a
+    value). Returns the largest decrease of |u| (inf when a cell first becomes finite).
     """
-    a2 = np.empty(3)
-    sp2 = np.empty(3)
     change = 0.0
     F = fa if fa > 0 else nx  # cells per block along x (one block when fa = 0)
     nb = nx // F
@@ -257,14 +248,6 @@ def sweep(u, fixed, ox, oy, oz, nx, ny, nz, dim, h, active, fa, rows, order=1, l
                         ii = i + ox
                         v = u[kk, jj, ii]
                         old = abs(v)
-                        if order == 2:
-                            if abs(u1[kk, jj, ii]) < limit:  # decided by u1: fixed set
-                                new = min(_update2(u, u1, kk, jj, ii, dim, h, a2, sp2), limit)
-                                d = abs(new - old)
-                                if d > change:
-                                    change = d
-                                u[kk, jj, ii] = -new if v <= 0.0 else new
-                            continue
                         a = min(abs(u[kk, jj, ii - 1]), abs(u[kk, jj, ii + 1]))
                         b = min(abs(u[kk, jj - 1, ii]), abs(u[kk, jj + 1, ii]))
                         if dim == 3:
@@ -282,9 +265,11 @@ def sweep(u, fixed, ox, oy, oz, nx, ny, nz, dim, h, active, fa, rows, order=1, l
 
 
 @jit
-def hold_near(u, fixed, ox, oy, oz, nx, ny, nz, near, cap, active, fa):
-    """Cells with |u| < near become fixed (held); the others restart at sign * cap for a
-    first-order pass from the held ones (owned cells of active blocks)."""
+def second_order_cells(u1, fixed, ox, oy, oz, nx, ny, nz, limit, active, fa, cells, keys):
+    """The cells the second-order pass refines: owned, not fixed, |u1| < limit, in active
+    blocks; writes their ghosted indices (kk, jj, ii) to cells and |u1| to keys; returns
+    how many."""
+    n = 0
     F = fa if fa > 0 else (1 << 40)  # one block covers the box when fa = 0
     for bk in range(oz // F, (oz + nz - 1) // F + 1):
         for bj in range(oy // F, (oy + ny - 1) // F + 1):
@@ -294,12 +279,39 @@ def hold_near(u, fixed, ox, oy, oz, nx, ny, nz, near, cap, active, fa):
                 for kk in range(max(oz, bk * F), min(oz + nz, (bk + 1) * F)):
                     for jj in range(max(oy, bj * F), min(oy + ny, (bj + 1) * F)):
                         for ii in range(max(ox, bi * F), min(ox + nx, (bi + 1) * F)):
-                            v = u[kk, jj, ii]
-                            if abs(v) < near:
-                                fixed[kk - oz, jj - oy, ii - ox] = 1
-                            elif not fixed[kk - oz, jj - oy, ii - ox]:
-                                u[kk, jj, ii] = -cap if v <= 0.0 else cap
-    return 0
+                            w = abs(u1[kk, jj, ii])
+                            if fixed[kk - oz, jj - oy, ii - ox] or not w < limit:
+                                continue
+                            cells[n, 0] = kk
+                            cells[n, 1] = jj
+                            cells[n, 2] = ii
+                            keys[n] = w
+                            n += 1
+    return n
+
+
+@jit
+def second_order_pass(u, u1, cells, order, dim, h, limit):
+    """One pass of the second-order update (`_update2`) over `cells` in the given order
+    (increasing |u1|: every upwind input is then final before it is read, so one pass is
+    exact on one block; ghosts from other ranks need a pass per exchange). New |u| is at most
+    limit (the band's cap). Returns the largest change of |u|."""
+    a = np.empty(3)
+    sp = np.empty(3)
+    cand = np.empty((3, 4))
+    change = 0.0
+    for q in range(order.shape[0]):
+        c = order[q]
+        kk = cells[c, 0]
+        jj = cells[c, 1]
+        ii = cells[c, 2]
+        v = u[kk, jj, ii]
+        new = min(_update2(u, u1, kk, jj, ii, dim, h, a, sp, cand), limit)
+        d = abs(new - abs(v))
+        if d > change:
+            change = d
+        u[kk, jj, ii] = -new if v <= 0.0 else new
+    return change
 
 
 @jit
