@@ -12,7 +12,8 @@ per second per rank (all markers / ranks / MPI max time of Particles.advect + mi
 2 ranks the deformation sphere sits mostly in one rank's block, so this is load-imbalanced).
 
 Refinement: `--levels 0 1 2` runs each method with the LEAF resolution fixed at --resolution
-and the base grid --resolution / 2^L (grid.levels = L), and also prints the refined base
+and the base grid --resolution / 2^L (grid.levels = L); with `--base N` the BASE grid is fixed
+at N instead and the leaf is N 2^L (the per-level growth at a fixed time step). It also prints the refined base
 cells (the mask) with the leaf cells of the mask and of the widest nested mask (where the
 velocity is prolonged; the first BFECC pass runs on the one below it). Steps are sized by the base grid, so a
 coarser base takes fewer, larger steps per unit time.
@@ -34,6 +35,8 @@ def main():
     p.add_argument("--dim", type=int, default=3, choices=(2, 3))
     p.add_argument("--levels", type=int, nargs="+", default=[0],
                    help="refinement levels to run at the same leaf resolution")
+    p.add_argument("--base", type=int, default=0,
+                   help="fix the base grid at this resolution (leaf = base 2^L) instead of the leaf")
     p.add_argument("--methods", nargs="+", default=["plain", "particle"])
     args, rest = p.parse_known_args()
     init_petsc(rest)
@@ -47,7 +50,7 @@ def main():
     out = comm.bcast(out, root=0)
     rows = []
     for levels, method in ((L, m) for L in args.levels for m in args.methods):
-        base = args.resolution >> levels
+        base = args.base or args.resolution >> levels
         ns = argparse.Namespace(scene=scene, config=[], t_end=None, frames=None, interval=None,
                                 checkpoint_every=None, steps=None,
                                 sets=[f"grid.resolution={base}", f"grid.levels={levels}",
@@ -59,6 +62,7 @@ def main():
         sim.run()  # warm-up (compiles); ends with a checkpoint
         stage = next(s for s in sim.stages if s.name == "levelset")
         walls, phases, rates = [], {}, []
+        t0 = sim.state.time
         for _ in range(args.steps):
             sim.max_steps, sim.steps_run = 1, 0
             sim.schedules = []
@@ -70,6 +74,7 @@ def main():
                 t = comm.allreduce(stage.timings["advect_markers"], op=MPI.MAX)
                 n_all = stage.markers.global_count()
                 rates.append(n_all / comm.size / t if t > 0 else 0.0)
+        dt = (sim.state.time - t0) / args.steps
         markers = stage.markers.global_count() if method == "particle" else 0
         rate = float(np.mean(rates)) if rates else 0.0
         refined = sim.figures().get("levelset.refined_cells", "-")
@@ -77,12 +82,13 @@ def main():
             r = stage.refinement
             lc = [comm.allreduce(r.leaf_cells(p)) for p in (0, len(r.blocks) - 1)]
             refined = f"{refined} ({lc[0]} / {lc[1]} leaf cells in mask / widest mask)"
-        rows.append((f"{method}, base {base}, levels {levels}, refined {refined}",
+        rows.append((f"{method}, leaf {base << levels}, base {base}, levels {levels}, dt {dt:.4g}, "
+                     f"refined {refined}",
                      float(np.mean(walls)), {k: float(np.mean(v)) for k, v in phases.items()},
                      markers, rate))
     if comm.rank == 0:
-        n = args.resolution
-        print(f"{scene}, {n}^{args.dim} leaf cells, {comm.size} rank(s), "
+        n = f"base {args.base}" if args.base else f"{args.resolution}^{args.dim} leaf cells"
+        print(f"{scene}, {n}, {comm.size} rank(s), "
               f"mean of {args.steps} steps after 2 warm-up steps")
         print("| method | s/step (levelset stage) | markers | markers advected /s/rank | phases s |")
         print("|---|---|---|---|---|")

@@ -98,11 +98,13 @@ def test_mask_covers_the_interface_and_clamps_outside():
     assert np.all(np.abs(phi.owned[0][~out]) <= r.cap + 4 * g.h)
 
 
-@pytest.mark.parametrize("dim,levels", [(2, 1), (2, 2), (3, 1), (3, 2)])
-def test_masked_kernels_agree_with_unmasked_on_the_mask(dim, levels):
+@pytest.mark.parametrize("dim,levels,tile", [(2, 1, 2), (2, 2, 2), (2, 2, 4), (2, 3, 2),
+                                             (3, 1, 2), (3, 2, 2), (3, 2, 4)])
+def test_masked_kernels_agree_with_unmasked_on_the_mask(dim, levels, tile):
     """The prolongation, the three advection schemes and the reinitialisation restricted to
-    the nested masks give the unmasked values on the masked cells (bit for bit) and leave
-    the cells outside the mask untouched."""
+    the nested masks (tiles of `tile` leaf cells) give the unmasked values on the masked
+    cells (bit for bit) and leave the cells outside the mask untouched; the mask holds the
+    advected interface (it does not lag)."""
     from hybrid_mp.advection import Advector, ghost_width
     from hybrid_mp.grid import Grid
     from hybrid_mp.levelset import water_volume
@@ -110,7 +112,8 @@ def test_masked_kernels_agree_with_unmasked_on_the_mask(dim, levels):
     from hybrid_mp.reinit import Reinitializer
 
     g = Grid((1.0,) * dim, 16, ghost=ghost_width(1.0))
-    r = Refinement(g, levels, dilate=1, nested=4)
+    r = Refinement(g, levels, dilate=1, nested=4, tile=tile)
+    assert r.tile == min(tile, 2 ** levels)
     leaf = r.leaf
     phi = leaf.new_field("phi_leaf")
     X, Y, Z = leaf.coordinates(leaf.cells)
@@ -127,11 +130,12 @@ def test_masked_kernels_agree_with_unmasked_on_the_mask(dim, levels):
     full, part = leaf.new_velocity("full"), leaf.new_velocity("part")
     r.prolong(vel, full)
     r.prolong(vel, part, masked=True)
-    fz = r.f if dim == 3 else 1
+    t = r.tile
+    fz = t if dim == 3 else 1
 
     def on_leaf(blocks):
         b = blocks[:-1, :-1, :-1]
-        return np.repeat(np.repeat(np.repeat(b, fz, 0), r.f, 1), r.f, 2).astype(bool)
+        return np.repeat(np.repeat(np.repeat(b, fz, 0), t, 1), t, 2).astype(bool)
 
     for d in range(dim):  # faces of the widest mask (the lower face of each of its cells)
         cells = on_leaf(r.blocks[-1])[leaf.cells.owned]
@@ -145,18 +149,23 @@ def test_masked_kernels_agree_with_unmasked_on_the_mask(dim, levels):
         b.data[...] = phi.data
         Advector(leaf, scheme).advect_scalar(a, full, dt)
         adv = Advector(leaf, scheme)
-        adv.advect_scalar(b, part, dt, active=(r.f, r.blocks[:passes]))
+        adv.advect_scalar(b, part, dt, active=(t, r.blocks[:passes]))
         assert np.array_equal(b.owned[inside], a.owned[inside]), scheme
+        assert inside[np.abs(a.owned) < 1.5 * leaf.h].all(), scheme  # the new interface
         assert np.array_equal(b.owned[~inside], phi.owned[~inside]), scheme
         assert adv.stats["points"] == inside.sum() == r.leaf_cells(0)
         # reinitialisation: outside the mask the unmasked one computes distances that the
-        # clamp then overwrites; on the mask both agree
+        # clamp then overwrites; the masked one takes the clamped values there as boundary
+        # data (never smaller than the distances), so on the mask it agrees within 6 leaf
+        # cells of the interface and is never smaller in magnitude beyond
         Reinitializer(leaf, band=8).reinitialize(a, keep_interface=True)
-        Reinitializer(leaf, band=8).reinitialize(b, keep_interface=True, active=(r.f, r.blocks[0]))
-        assert np.abs(b.owned[inside] - a.owned[inside]).max() <= 1e-12, scheme
+        Reinitializer(leaf, band=8).reinitialize(b, keep_interface=True, active=(t, r.blocks[0]))
+        near = inside & (np.abs(a.owned) < 6 * leaf.h)
+        assert np.abs(b.owned[near] - a.owned[near]).max() <= 1e-12, scheme
+        assert (np.abs(b.owned[inside]) >= np.abs(a.owned[inside]) - 1e-12).all(), scheme
         r.clamp(a)
         r.clamp(b)
-        assert np.abs(b.owned - a.owned).max() <= 1e-12, scheme
+        assert np.abs(b.owned[~inside] - a.owned[~inside]).max() <= 1e-12, scheme
     v = water_volume(phi)
     assert abs(r.water_volume(phi) - v) <= 1e-12 * v
 

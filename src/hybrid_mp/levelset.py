@@ -104,14 +104,14 @@ class LevelSet(Stage):
         active = None
         if self.refinement is not None and self.MASKED:
             r = self.refinement
-            active = (r.f, r.blocks[: self.PASSES[self.advector.scheme]])
+            active = (r.tile, r.blocks[: self.PASSES[self.advector.scheme]])
         self.advector.advect_scalar(phi, vel, dt, active=active)
 
     def reinit_phi(self, phi):
         """Reinitialise, keeping interface values (on the masked base cells with L > 0)."""
         active = None
         if self.refinement is not None and self.MASKED:
-            active = (self.refinement.f, self.refinement.blocks[0])
+            active = (self.refinement.tile, self.refinement.blocks[0])
         self.reinit.reinitialize(phi, keep_interface=True, active=active)
 
     def _start_step(self, state):

@@ -56,56 +56,63 @@ def _blocks(a, f, dim):
 class Refinement:
     """The mask of refined base cells and the transfers between the base and the leaf grid."""
 
-    def __init__(self, base, levels, band=3.0, dilate=1, cap=8.0, nested=1):
+    # Leaf cells per mask tile along each axis (a power of 2; at most 2^L: a base cell).
+    TILE = 2
+
+    def __init__(self, base, levels, band=3.0, dilate=1, cap=8.0, nested=1, tile=None):
         self.base, self.levels = base, int(levels)
         self.nested = max(1, int(nested))
         self.leaf = base.refined(self.levels)
-        self.f = 1 << self.levels
+        self.f = f = 1 << self.levels
+        self.tile = t = min(int(tile or self.TILE), f)
+        if t < 1 or t & (t - 1):
+            raise ValueError(f"mask tile {t} is not a power of 2")
+        # the tiles as the cells of a grid on the same partition (the base grid when t = f)
+        self.tiles = base.refined(self.levels - (t.bit_length() - 1))
         self.band = float(band) * self.leaf.h
-        self.dilate = max(1, int(dilate))
+        # Reaches in tiles. A step of CFL <= dilate (base cells) moves the interface by at
+        # most D = dilate f leaf cells: the mask is the band dilated by D; a pass reads the
+        # stencil of a back-trace (D + 1 leaf cells away); the velocity is sampled at the
+        # point and at the trace's midpoint (D / 2, + 1 leaf cell for the face stencil).
+        D = max(1, int(dilate)) * f
+        self.dilate = -(-D // t)
+        self.reach = -(-(D + 1) // t)
+        self.vreach = -(-(D // 2 + 1) // t)
         self.cap = (float(cap) if cap else 8.0) * self.leaf.h  # cap: in leaf cells
-        self.field = base.new_field("refinement")  # 1 inside the mask (ghosted, for dilation)
-        self.mask = np.zeros(base.cells.own_shape[::-1], dtype=np.uint8)
-        self.reach = self.dilate + 1
-        self._near = np.zeros_like(self.mask)
+        self.field = self.tiles.new_field("refinement")  # 1 inside the mask (tiles, ghosted)
+        self.tile_mask = np.zeros(self.tiles.cells.own_shape[::-1], dtype=np.uint8)
+        self.mask = np.zeros(base.cells.own_shape[::-1], dtype=np.uint8)  # refined base cells
+        self._near = np.zeros_like(self.tile_mask)
         self._off = np.array(self.leaf.cells.owned_offset, dtype=np.int64)
         self._n = np.array(self.leaf.cells.own_shape, dtype=np.int64)
-        self._fz = self.f if base.dim == 3 else 1
+        self._tz = t if base.dim == 3 else 1
         self.blocks = []
         self.active_cells = 0
 
     # -- the mask ----------------------------------------------------------------------------
     def update(self, phi_leaf):
-        """Rebuild the mask from phi_leaf (ghosts valid). Collective (one ghost refresh per
-        dilation layer). Returns the local number of masked base cells."""
-        g, f = self.base, self.f
-        K.near_blocks(phi_leaf.data, self._off, f, self._fz, self.band, self._near)
+        """Rebuild the mask from phi_leaf (ghosts valid). Collective (ghost refreshes of the
+        tile field). Returns the local number of refined base cells (base cells with a
+        masked tile)."""
+        K.near_blocks(phi_leaf.data, self._off, self.tile, self._tz, self.band, self._near)
         m = self.field
         m.owned[...] = self._near
-        for _ in range(self.dilate):
-            m.update_ghosts()
-            a = m.data
-            grown = a.copy()
-            for ax in ((0, 1, 2) if g.dim == 3 else (1, 2)):  # a separable 3-point max filter
-                n = a.shape[ax]
-                lo, hi, mid = [slice(None)] * 3, [slice(None)] * 3, [slice(None)] * 3
-                lo[ax], mid[ax], hi[ax] = slice(0, n - 2), slice(1, n - 1), slice(2, n)
-                src = grown.copy()
-                grown[tuple(mid)] = np.maximum(np.maximum(src[tuple(lo)], src[tuple(hi)]),
-                                               src[tuple(mid)])
-            m.owned[...] = grown[g.cells.owned]
         m.update_ghosts()
-        self.mask[...] = m.owned > 0.5
+        data = self._dilated(m, self.dilate)
+        self.tile_mask[...] = m.owned > 0.5
+        self.mask[...] = _blocks(self.tile_mask, self.f // self.tile,
+                                 self.base.dim).max(axis=(1, 3, 5))
         self.active_cells = int(self.mask.sum())
-        self.blocks = [self._block_array(m.data)]
-        for _ in range(1, self.nested):
-            self.blocks.append(self._block_array(self._dilated(m, self.reach)))
+        self.blocks = [self._block_array(data)]
+        for p in range(1, self.nested):  # the last one: where the velocity is sampled
+            reach = self.vreach if p == self.nested - 1 else self.reach
+            self.blocks.append(self._block_array(self._dilated(m, reach)))
         return self.active_cells
 
     def _dilated(self, m, layers):
-        """m (ghosts valid) dilated by `layers` base cells, as its ghosted data (ghosts valid);
-        up to `ghost` layers per ghost refresh (collective)."""
-        g = self.base
+        """m (ghosts valid) dilated by `layers` tiles, in place, as its ghosted data (ghosts
+        valid); up to `ghost` layers per ghost refresh (collective)."""
+        g = self.tiles
         axes = (0, 1, 2) if g.dim == 3 else (1, 2)
         while layers > 0:
             t = min(layers, max(1, g.ghost))
@@ -125,18 +132,18 @@ class Refinement:
         return m.data
 
     def _block_array(self, data):
-        """uint8 activity of the ghosted base cells plus one upper layer per axis."""
+        """uint8 activity of the ghosted tiles plus one upper layer per axis."""
         a = np.pad(data > 0.5, [(0, 1)] * 3, mode="edge")
         return np.ascontiguousarray(a.astype(np.uint8))
 
     def leaf_cells(self, p=0):
-        """Local number of leaf cells in the owned blocks of blocks[p]."""
-        own = self.base.cells.owned
-        return int(self.blocks[p][:-1, :-1, :-1][own].sum()) * self.f ** self.base.dim
+        """Local number of leaf cells in the owned tiles of blocks[p]."""
+        own = self.tiles.cells.owned
+        return int(self.blocks[p][:-1, :-1, :-1][own].sum()) * self.tile ** self.base.dim
 
     def clamp(self, phi_leaf):
         """Outside the mask phi_leaf becomes its clamped sign, +-cap; ghosts refreshed."""
-        K.clamp_outside(phi_leaf.data, self._off, self.f, self._fz, self.mask, self.cap)
+        K.clamp_outside(phi_leaf.data, self._off, self.tile, self._tz, self.tile_mask, self.cap)
         phi_leaf.update_ghosts()
 
     def water_volume(self, phi_leaf):
@@ -171,7 +178,7 @@ class Refinement:
         masked: only the faces in blocks of the widest nested mask (blocks[-1], after
         `update`); the others keep their values."""
         if masked:
-            active, fa = self.blocks[-1], self.f
+            active, fa = self.blocks[-1], self.tile
         else:
             active, fa = self._no_mask, 0
         for d in range(self.base.dim):
