@@ -31,6 +31,16 @@ def test_refined_grid_shares_the_partition_and_region(dim):
     assert g.refined(0) is g
     leaf = g.refined(2)
     assert leaf.h == g.h / 4 and leaf.levels == 2 and leaf.ghost == 12
+    # leaf refreshes mirror 2 layers beyond walls (what the leaf kernels read), or all
+    assert g.wall_depth is None and leaf.wall_depth == 2
+    a = leaf.new_field("a")
+    a.owned[...] = np.random.default_rng(1).random(a.owned.shape)
+    a.update_ghosts()
+    lo = a.layout.owned_offset[0]
+    assert np.array_equal(a.data[..., lo - 2:lo], a.data[..., lo:lo + 2][..., ::-1])
+    assert not a.data[..., : lo - 2].any()
+    a.fill_wall_ghosts(depth=leaf.ghost)
+    assert np.array_equal(a.data[..., :lo], a.data[..., lo:2 * lo][..., ::-1])
     for d in range(dim):
         assert leaf.n[d] == 4 * g.n[d]
         assert np.array_equal(leaf.ranges[d], 4 * g.ranges[d])

@@ -23,6 +23,7 @@ from hybrid_mp.kernels import ghosts as _ghosts
 from hybrid_mp.stack import petsc
 
 AXES = "xyz"
+LEAF_WALL_DEPTH = 2  # wall ghost layers a leaf grid's refreshes fill (Grid.refined)
 
 
 @dataclass(frozen=True)
@@ -103,6 +104,7 @@ class Grid:
         )
         self.resolution = int(resolution)
         self.levels = 0  # refinement levels below the base grid this grid is (see refined())
+        self.wall_depth = None  # ghost layers beyond walls that refreshes fill (None: all)
         self.proc_sizes = tuple(cell_da.getProcSizes())
         self.ranges = [np.asarray(r, dtype=PETSc.IntType) for r in cell_da.getOwnershipRanges()]
         for d in range(dim):
@@ -156,7 +158,10 @@ class Grid:
         """The leaf grid `levels` refinement levels below this one: the same box with cells
         h / 2^levels, the same partition scaled by 2^levels and the ghost width scaled too, so
         a rank's base and leaf ghosted blocks cover the same region of space (a leaf ghosted
-        block is exactly 2^levels times the base block per axis). levels = 0 returns self."""
+        block is exactly 2^levels times the base block per axis). levels = 0 returns self.
+        Ghost refreshes of the leaf grid's fields mirror only LEAF_WALL_DEPTH layers beyond
+        walls (`wall_depth`): the leaf kernels clamp positions to the domain and read at most
+        one layer there; `Field.fill_wall_ghosts(depth=grid.ghost)` fills them all."""
         levels = int(levels)
         if levels == 0:
             return self
@@ -165,6 +170,7 @@ class Grid:
                     ghost=self.ghost * f, proc_sizes=self.proc_sizes,
                     ownership_ranges=[r * f for r in self.ranges[: self.dim]])
         leaf.levels = levels
+        leaf.wall_depth = LEAF_WALL_DEPTH
         return leaf
 
     # -- coordinates -----------------------------------------------------------------------
@@ -255,22 +261,24 @@ class Field:
                 if rule not in self.RULES:
                     raise ValueError(f"ghost rule {rule!r}; allowed: {', '.join(self.RULES)}")
         self._bc = sides
-        self._planes = None
+        self._planes = {}
 
     def update_ghosts(self):
         if self.grid.petsc_ghosts:  # one rank, no periodic axis: no ghost comes from PETSc
             self.layout.da.localToLocal(self.local, self.local)
         self.fill_wall_ghosts()
 
-    def fill_wall_ghosts(self):
-        for ax, (dst, src, sign) in self._wall_planes():
+    def fill_wall_ghosts(self, depth=None):
+        """Mirror the ghosts beyond walls, `depth` layers (default: the grid's wall_depth,
+        None = all)."""
+        for ax, (dst, src, sign) in self._wall_planes(depth or self.grid.wall_depth):
             _ghosts.fill_planes(self.data, ax, dst, src, sign)
 
-    def _wall_planes(self):
+    def _wall_planes(self, depth):
         """The wall-mirror plane copies per numpy axis, in order: (axis, (dst, src, sign)),
-        src = -1 for a plane set to zero (cached per ghost rule)."""
-        if self._planes is not None:
-            return self._planes
+        src = -1 for a plane set to zero (cached per ghost rule and depth)."""
+        if depth in self._planes:
+            return self._planes[depth]
         lay, g = self.layout, self.grid
         out = []
         for d in range(g.dim):
@@ -288,7 +296,7 @@ class Field:
                 if ghosts[side] <= 0:
                     continue
                 rule, edge = self.bc[d][side], edges[side]
-                for k in range(1, ghosts[side] + 1):
+                for k in range(1, min(ghosts[side], depth or ghosts[side]) + 1):
                     if rule == "copy":
                         src, sign = edge, 1.0
                     else:
@@ -301,7 +309,7 @@ class Field:
                 dst, src, sign = zip(*ops)
                 out.append((ax, (np.array(dst, dtype=np.int64), np.array(src, dtype=np.int64),
                                  np.array(sign, dtype=float))))
-        self._planes = out
+        self._planes[depth] = out
         return out
 
     def to_global(self):

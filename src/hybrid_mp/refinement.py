@@ -205,6 +205,7 @@ def _factor(base, phi_leaf):
 def water_fraction(base, phi_leaf):
     """Ghosted base array: the mean over each base cell's leaf cells of the smeared water
     indicator H(-phi_leaf) (half-width 1.5 leaf cells): the cell's water fraction."""
+    phi_leaf.fill_wall_ghosts(depth=phi_leaf.grid.ghost)  # the base ghosts read them all
     hw = heaviside_water(phi_leaf.data, phi_leaf.grid.h)
     return _blocks(hw, _factor(base, phi_leaf), base.dim).mean(axis=(1, 3, 5))
 
@@ -216,6 +217,7 @@ def face_coefficients(base, phi_leaf, rho_water, rho_air):
     the leaf's sub-cell fraction in place of the two-sample estimate. Arrays of shape
     `base.faces[d].array_shape`; the outermost faces of the block reuse their cell."""
     g, f = base, _factor(base, phi_leaf)
+    phi_leaf.fill_wall_ghosts(depth=phi_leaf.grid.ghost)  # the base ghosts read them all
     hw = heaviside_water(phi_leaf.data, phi_leaf.grid.h)
     cl = g.cells
     out = []
