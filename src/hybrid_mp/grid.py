@@ -23,7 +23,9 @@ from hybrid_mp.kernels import ghosts as _ghosts
 from hybrid_mp.stack import petsc
 
 AXES = "xyz"
-LEAF_WALL_DEPTH = 2  # wall ghost layers a leaf grid's refreshes fill (Grid.refined; 2: the second-order reinit reads 2)
+# Ghost layers beyond walls a leaf grid's refreshes fill (Grid.refined): the leaf kernels
+# read one, the second-order reinitialisation two.
+LEAF_WALL_DEPTH = 2
 
 
 @dataclass(frozen=True)
