@@ -24,13 +24,14 @@ def last_row(outdir):
 
 # -- in-process, one rank -----------------------------------------------------------------
 @pytest.mark.parametrize("dim", [2, 3])
-def test_refined_grid_shares_the_partition_and_region(dim):
+def test_refined_grid_shares_the_partition(dim):
     from hybrid_mp.grid import Grid
 
-    g = Grid((1.0,) * (dim - 1) + (0.5,), 8, ghost=3)
+    g = Grid((1.0,) * (dim - 1) + (0.5,), 8, ghost=3)  # ghost_width(CFL 1)
     assert g.refined(0) is g
     leaf = g.refined(2)
-    assert leaf.h == g.h / 4 and leaf.levels == 2 and leaf.ghost == 12
+    # the leaf ghost is what a leaf back-trace of CFL 1 (base) needs: ghost_width(4) = 6
+    assert leaf.h == g.h / 4 and leaf.levels == 2 and leaf.ghost == 6
     # leaf refreshes mirror 2 layers beyond walls (what the leaf kernels read), or all
     assert g.wall_depth is None and leaf.wall_depth == 2
     a = leaf.new_field("a")
@@ -44,8 +45,8 @@ def test_refined_grid_shares_the_partition_and_region(dim):
     for d in range(dim):
         assert leaf.n[d] == 4 * g.n[d]
         assert np.array_equal(leaf.ranges[d], 4 * g.ranges[d])
-        assert leaf.cells.ghost_start[d] == 4 * g.cells.ghost_start[d]
-        assert leaf.cells.ghost_shape[d] == 4 * g.cells.ghost_shape[d]
+        assert leaf.cells.own_start[d] == 4 * g.cells.own_start[d]
+        assert leaf.cells.own_shape[d] == 4 * g.cells.own_shape[d]
 
 
 @pytest.mark.parametrize("dim", [2, 3])

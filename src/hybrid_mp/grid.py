@@ -156,24 +156,34 @@ class Grid:
             self._star = self._layout(da, (0.5,) * self.dim)
         return self._star
 
-    def refined(self, levels):
+    def refined(self, levels, ghost=None):
         """The leaf grid `levels` refinement levels below this one: the same box with cells
-        h / 2^levels, the same partition scaled by 2^levels and the ghost width scaled too, so
-        a rank's base and leaf ghosted blocks cover the same region of space (a leaf ghosted
-        block is exactly 2^levels times the base block per axis). levels = 0 returns self.
+        h / 2^levels on the same partition scaled by 2^levels (a rank's leaf block covers its
+        base block). Its ghost width is what a leaf kernel needs, not the base ghost scaled:
+        this grid's ghost ceil(CFL) + 2 (`advection.ghost_width`) bounds the CFL number, a
+        leaf back-trace crosses at most ceil(CFL) 2^levels leaf cells, so the leaf ghost is
+        (ghost - 2) 2^levels + 2 (at least 2 and half a base cell), or `ghost` if given.
+        levels = 0 returns self (unless another ghost is asked for).
         Ghost refreshes of the leaf grid's fields mirror only LEAF_WALL_DEPTH layers beyond
         walls (`wall_depth`): the leaf kernels clamp positions to the domain and read at most
-        one layer there; `Field.fill_wall_ghosts(depth=grid.ghost)` fills them all."""
+        two layers there; `Field.fill_wall_ghosts(depth=grid.ghost)` fills them all."""
         levels = int(levels)
-        if levels == 0:
-            return self
         f = 1 << levels
+        if ghost is None:
+            ghost = self.leaf_ghost(levels)
+        if levels == 0 and ghost == self.ghost:
+            return self
         leaf = Grid(self.size, self.resolution * f, origin=self.origin, periodic=self.periodic,
-                    ghost=self.ghost * f, proc_sizes=self.proc_sizes,
+                    ghost=int(ghost), proc_sizes=self.proc_sizes,
                     ownership_ranges=[r * f for r in self.ranges[: self.dim]])
-        leaf.levels = levels
-        leaf.wall_depth = LEAF_WALL_DEPTH
+        leaf.levels = self.levels + levels
+        leaf.wall_depth = LEAF_WALL_DEPTH if leaf.levels else self.wall_depth
         return leaf
+
+    def leaf_ghost(self, levels):
+        """The default ghost width of `refined(levels)` (see there)."""
+        f = 1 << int(levels)
+        return max(2, f // 2, (self.ghost - 2) * f + 2) if levels else self.ghost
 
     # -- coordinates -----------------------------------------------------------------------
     def coordinates(self, layout, ghosted=True):

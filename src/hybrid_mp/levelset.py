@@ -14,8 +14,8 @@ prolonged to the leaf faces, reinitialises it, clamps it outside the mask to +-c
 sign and restricts it to `phi`; output `refinement` is the mask. With L = 0 the leaf grid is
 the base grid, `phi` is the level set and none of this runs (bit-identical to before).
 The advection (and the prolongation it reads) and the reinitialisation only visit the leaf
-cells of masked base cells (`LevelSet.MASKED`; the nested masks of `refinement.Refinement`),
-so their cost follows the interface, not the leaf grid.
+cells of masked tiles (2 leaf cells per axis; `LevelSet.MASKED`; the nested masks of
+`refinement.Refinement`), so their cost follows the interface, not the leaf grid.
 """
 
 import math
@@ -66,9 +66,9 @@ class LevelSet(Stage):
         self.refinement = None
         self._figures = {}
 
-    # Mask band: base cells with |phi_leaf| below this many leaf cells somewhere inside.
+    # Mask band: tiles with |phi_leaf| below this many leaf cells somewhere inside.
     MASK_BAND = 3.0
-    # With L > 0: advect, prolong and reinitialise on the masked base cells only (False: the
+    # With L > 0: advect, prolong and reinitialise on the masked tiles only (False: the
     # whole leaf grid, as before the mask-restricted kernels; kept for comparisons).
     MASKED = True
     PASSES = {"semi-lagrangian": 1, "maccormack": 2, "bfecc": 3}

@@ -2,9 +2,11 @@
 
 `grid.resolution` is the base grid of velocity and pressure; with `grid.levels = L` the level
 set (and its particle-level-set markers) lives on the LEAF grid `base.refined(L)`: cells of
-h / f, f = 2^L, on the same partition (a rank's base and leaf ghosted blocks cover the same
-region, a leaf block is f times the base block per axis). L = 0 is the uniform grid: the leaf
-grid is the base grid and nothing here is used.
+h / f, f = 2^L, on the same partition (a rank's leaf block is f times its base block per
+axis). Its ghost width is what the leaf kernels need (`Grid.refined`: a back-trace of CFL
+<= ceil(CFL) base cells, about half the base ghost scaled by f), in whole tiles, and its
+refreshes mirror two layers beyond walls. L = 0 is the uniform grid: the leaf grid is the
+base grid and nothing here is used.
 
 State fields with L > 0 (the design choice):
 - `phi_leaf`: the leaf level set (leaf cells, phi <= 0 water): what the level-set stage
@@ -13,26 +15,30 @@ State fields with L > 0 (the design choice):
   the restriction of phi_leaf, its multilinear value at the base cell centres (the mean of
   the 2^d leaf cells around the centre).
 - the base grid's water fraction (density, viscosity) and the projection's face
-  coefficients come from phi_leaf (`water_fraction`, `face_coefficients`).
+  coefficients come from phi_leaf (`water_fraction`, `face_coefficients`: computed on the
+  owned base cells / faces, ghosts refreshed on the base grid).
 
-The mask (`Refinement.update`, rebuilt every step before the level-set work): base cells with
-|phi_leaf| < `band` leaf cells somewhere inside, dilated by `dilate` base cells (>= the CFL
-number, so it never lags the interface in a step). Outside it phi_leaf is only a clamped sign,
-+-cap (cap = the reinitialisation band, default 8 leaf cells). It is written to the output as
-`refinement` (1 inside, 0 outside, base cells).
+The mask (`Refinement.update`, rebuilt every step before the level-set work) is made of
+TILES of `tile` leaf cells per axis (`Refinement.TILE` = 2, at most a base cell; the tiles
+are the cells of the grid `tiles` on the same partition): tiles with |phi_leaf| < `band`
+leaf cells somewhere inside, dilated by the tiles a step can move the interface, D =
+`dilate` (>= the CFL number, base cells) f leaf cells, so it never lags the interface in a
+step. Outside it phi_leaf is only a clamped sign, +-cap (cap = the reinitialisation band,
+default 8 leaf cells). `mask` is the refined BASE cells (those with a masked tile), written
+to the output as `refinement` (1 inside, 0 outside) and counted in `active_cells`.
 
 Mask-restricted work (`blocks`, `nested`): the level-set kernels visit only the leaf cells of
-active base cells (blocks of 2^(L d) leaf cells). `update` also builds the nested masks
-`blocks[p]`, p = 0 .. nested - 1: blocks[0] is the mask, blocks[p] the mask dilated by
-p * `reach` base cells (reach = dilate + 1: the base cells a back-trace of CFL <= dilate plus
-its interpolation stencil can cross). They are uint8 arrays on the base cells of the ghosted
-block plus one upper layer per axis (for the upper wall faces), indexed by a leaf array's
-local index // 2^L (`kernels.advect`, `kernels.sweeping`, `kernels.refinement`). A scheme's
-last pass runs on blocks[0], each earlier pass on the next wider mask, and the velocity is
-prolonged on the widest, so every value a pass reads was computed by the pass before: on the
-mask the result is bit-identical to the unmasked computation of the same input. Outside the
-mask phi_leaf is never written by the advection or the reinitialisation (it keeps its clamped
-sign value).
+active tiles. `update` also builds the nested masks `blocks[p]`, p = 0 .. nested - 1:
+blocks[0] is the mask, blocks[p] for 0 < p < nested - 1 the previous one dilated by `reach`
+tiles (D + 1 leaf cells: a back-trace plus its interpolation stencil), the last one the
+previous dilated by `vreach` tiles (D / 2 + 1: the velocity is sampled at a point and at its
+trace's midpoint). They are uint8 arrays on the tiles of the ghosted block plus one upper
+layer per axis (for the upper wall faces), indexed by a leaf array's local index // tile
+(`kernels.advect`, `kernels.sweeping`, `kernels.refinement`). A scheme's last pass runs on
+blocks[0], each earlier pass on the next wider mask, and the velocity is prolonged on the
+last, so every value a pass reads was computed by the pass before: on the mask the result is
+bit-identical to the unmasked computation of the same input. Outside the mask phi_leaf is
+never written by the advection or the reinitialisation (it keeps its clamped sign value).
 
 Every method is collective over the grid's communicator only through ghost refreshes (DMDA
 scatters that every rank reaches, with or without interface).
@@ -62,13 +68,15 @@ class Refinement:
     def __init__(self, base, levels, band=3.0, dilate=1, cap=8.0, nested=1, tile=None):
         self.base, self.levels = base, int(levels)
         self.nested = max(1, int(nested))
-        self.leaf = base.refined(self.levels)
         self.f = f = 1 << self.levels
         self.tile = t = min(int(tile or self.TILE), f)
         if t < 1 or t & (t - 1):
             raise ValueError(f"mask tile {t} is not a power of 2")
-        # the tiles as the cells of a grid on the same partition (the base grid when t = f)
-        self.tiles = base.refined(self.levels - (t.bit_length() - 1))
+        # the leaf grid, its ghost width a whole number of tiles, and the tiles as the cells
+        # of a grid on the same partition whose ghosted block is the leaf's, in tiles
+        self.leaf = base.refined(self.levels, ghost=-(-base.leaf_ghost(self.levels) // t) * t)
+        self.tiles = base.refined(self.levels - (t.bit_length() - 1), ghost=self.leaf.ghost // t)
+        self.tiles.wall_depth = None  # the dilations read every ghost layer
         self.band = float(band) * self.leaf.h
         # Reaches in tiles. A step of CFL <= dilate (base cells) moves the interface by at
         # most D = dilate f leaf cells: the mask is the band dilated by D; a pass reads the
@@ -202,43 +210,48 @@ def _factor(base, phi_leaf):
     return 1 << phi_leaf.grid.levels
 
 
+def _scratch(base, layout, key):
+    """A base Field on `layout` reused between calls (even ghost rule)."""
+    cache = base.__dict__.setdefault("_refinement_scratch", {})
+    if key not in cache:
+        cache[key] = base.new_field(f"refinement_{key}", layout)
+    return cache[key]
+
+
 def water_fraction(base, phi_leaf):
     """Ghosted base array: the mean over each base cell's leaf cells of the smeared water
-    indicator H(-phi_leaf) (half-width 1.5 leaf cells): the cell's water fraction."""
-    phi_leaf.fill_wall_ghosts(depth=phi_leaf.grid.ghost)  # the base ghosts read them all
-    hw = heaviside_water(phi_leaf.data, phi_leaf.grid.h)
-    return _blocks(hw, _factor(base, phi_leaf), base.dim).mean(axis=(1, 3, 5))
+    indicator H(-phi_leaf) (half-width 1.5 leaf cells): the cell's water fraction. Computed
+    on the owned base cells; the ghosts are refreshed (collective; beyond walls: mirrors)."""
+    hw = heaviside_water(phi_leaf.owned, phi_leaf.grid.h)
+    out = _scratch(base, base.cells, "water")
+    out.owned[...] = _blocks(hw, _factor(base, phi_leaf), base.dim).mean(axis=(1, 3, 5))
+    out.update_ghosts()
+    return out.data.copy()
+
 
 def face_coefficients(base, phi_leaf, rho_water, rho_air):
     """1/rho on the base faces of every axis from the leaf level set: the water fraction
     theta of each face's dual cell (half a base cell either side of the face, the face's
     extent across it), from the leaf cells' smeared H, and beta = 1 / (theta rho_water +
     (1 - theta) rho_air). The ghost-fluid coefficient of `pressure.face_coefficients` with
-    the leaf's sub-cell fraction in place of the two-sample estimate. Arrays of shape
-    `base.faces[d].array_shape`; the outermost faces of the block reuse their cell."""
+    the leaf's sub-cell fraction in place of the two-sample estimate. theta is computed on
+    the owned faces (the leaf ghosts cover half a base cell) and its ghosts are refreshed
+    (collective; beyond walls: mirrors). Arrays of shape `base.faces[d].array_shape`."""
     g, f = base, _factor(base, phi_leaf)
-    phi_leaf.fill_wall_ghosts(depth=phi_leaf.grid.ghost)  # the base ghosts read them all
-    hw = heaviside_water(phi_leaf.data, phi_leaf.grid.h)
-    cl = g.cells
+    phi_leaf.fill_wall_ghosts(depth=f // 2)  # dual cells of wall faces reach half a cell out
+    lay = phi_leaf.layout
+    o, n = lay.owned_offset, lay.own_shape
     out = []
     for d in range(g.dim):
         ax = 2 - d
+        sl = [slice(o[e], o[e] + n[e]) for e in range(3)][::-1]  # (z, y, x)
+        sl[ax] = slice(o[d] - f // 2, o[d] + n[d] + f // 2)  # n / f + 1 dual cells
+        hw = heaviside_water(phi_leaf.data[tuple(sl)], phi_leaf.grid.h)
+        theta = _blocks(hw, f, g.dim).mean(axis=(1, 3, 5))
         fl = g.faces[d]
-        pad = [(0, 0)] * 3
-        pad[ax] = (f // 2, f // 2)
-        p = np.pad(hw, pad, mode="edge")  # dual cell a = lower face of cell a
-        shape = list(p.shape)
-        shape[ax] = p.shape[ax] + (f - p.shape[ax] % f) % f
-        if shape[ax] != p.shape[ax]:
-            extra = [(0, 0)] * 3
-            extra[ax] = (0, shape[ax] - p.shape[ax])
-            p = np.pad(p, extra, mode="edge")
-        theta = _blocks(p, f, g.dim).mean(axis=(1, 3, 5))
-        off = fl.ghost_start[d] - cl.ghost_start[d]
-        n = fl.ghost_shape[d]
-        sl = [slice(None)] * 3
-        sl[ax] = slice(off, off + n)
-        theta = theta[tuple(sl)]
-        assert theta.shape == fl.array_shape, (theta.shape, fl.array_shape)
-        out.append(np.ascontiguousarray(1.0 / (theta * rho_water + (1.0 - theta) * rho_air)))
+        t = _scratch(base, fl, f"theta{d}")
+        own = [slice(0, m) for m in fl.own_shape[::-1]]
+        t.owned[...] = theta[tuple(own)]
+        t.update_ghosts()
+        out.append(np.ascontiguousarray(1.0 / (t.data * rho_water + (1.0 - t.data) * rho_air)))
     return out

@@ -14,10 +14,10 @@ from hybrid_mp.kernels import jit
 @jit
 def prolong(src, dst, c, b, f, own, active, fa):
     """dst (leaf, owned points in own = (i0, i1, j0, j1, k0, k1)) = multilinear interpolation
-    of src (base, ghosted) at the leaf points. Only leaf points inside an active base block
-    are visited when fa > 0: `active` (uint8) is indexed [k // fa, j // fa, i // fa] (the base
-    cells of the ghosted block, one extra layer per axis for the upper wall faces; in 2D
-    k = 0); fa = 0 visits every point.
+    of src (base, ghosted) at the leaf points. Only leaf points inside an active block (a mask
+    tile of fa leaf cells) are visited when fa > 0: `active` (uint8) is indexed
+    [k // fa, j // fa, i // fa] (the tiles of the ghosted block, one extra layer per axis for
+    the upper wall faces; in 2D k = 0); fa = 0 visits every point.
     Stencils are clamped into the base array (the caller's ghosts cover owned leaf points).
     Returns the number of points written."""
     nz, ny, nx = src.shape
@@ -62,7 +62,8 @@ def prolong(src, dst, c, b, f, own, active, fa):
 
 @jit
 def near_blocks(phi, off, f, fz, band, near):
-    """near[bk, bj, bi] (owned base cells) = 1 if some leaf cell of the block has |phi| < band.
+    """near[bk, bj, bi] (owned blocks of f leaf cells per axis: mask tiles) = 1 if some leaf
+    cell of the block has |phi| < band.
     off = local index (i, j, k) of the first owned leaf cell; fz = f in 3D, 1 in 2D."""
     nbz, nby, nbx = near.shape
     for bk in range(nbz):
@@ -84,7 +85,8 @@ def near_blocks(phi, off, f, fz, band, near):
 
 @jit
 def clamp_outside(phi, off, f, fz, mask, cap):
-    """Leaf cells of owned base cells with mask = 0: phi = cap where phi > 0, else -cap."""
+    """Leaf cells of owned blocks (mask tiles of f leaf cells per axis) with mask = 0:
+    phi = cap where phi > 0, else -cap."""
     nbz, nby, nbx = mask.shape
     for bk in range(nbz):
         for bj in range(nby):
