@@ -194,14 +194,14 @@ def pls(quick=False):
     so the exact ratio is 1); both advection schemes for zalesak. The plain level set with
     first-order reinitialisation is the foundation issue's baseline. The last rows put the
     same leaf grid on a base grid two levels coarser (grid.levels = 2: zalesak leaf 100 on
-    base 25, deformation leaf 64 on base 16); goal: within 1.5x of the uniform leaf grid's loss.
+    base 25, vortex leaf 128 on base 32, deformation leaf 64 on base 16); goal: within 1.5x of the uniform leaf grid's loss.
     """
     res = {"zalesak": 50 if quick else 100, "vortex": 64 if quick else 128,
            "deformation": 32 if quick else 64}
     variants = (("plain", 1), ("plain", 2), ("particle", 2))
     cases = [("zalesak", m, s, 0, o) for s in ("semi-lagrangian", "bfecc") for m, o in variants]
     cases += [(sc, m, "bfecc", 0, o) for sc in ("vortex", "deformation") for m, o in variants]
-    cases += [(sc, "particle", "bfecc", 2, 2) for sc in ("zalesak", "deformation")]
+    cases += [(sc, "particle", "bfecc", 2, 2) for sc in ("zalesak", "vortex", "deformation")]
     rows = []
     for scene, method, scheme, levels, order in cases:
         base = res[scene] >> levels
