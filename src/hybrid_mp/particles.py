@@ -334,26 +334,34 @@ class Particles:
         stats "clamped"/"removed", global); NaN/inf positions are always removed (counted in
         "removed" and "nonfinite"). stats "sent"/"received" are this rank's, "crossed" global.
         """
-        from hybrid_mp.kernels.particles import CLAMPED, NONFINITE, REMOVED, classify
+        from hybrid_mp.kernels.particles import CLAMPED, NONFINITE, REMOVED, all_home, classify
 
         MPI = _mpi()
         comm, n, me = self.comm, self._n, self.comm.rank
         pos = self._cols["positions"]
-        dest = np.empty(n, dtype=np.int64)
-        flags = np.empty(n, dtype=np.int8)
-        classify(pos, n, self.grid.dim, self._origin, self._length, self.grid.h, self._periodic,
-                 self.out_of_domain == "clamp", self._tabs[0], self._tabs[1], self._tabs[2],
-                 self._rank_of, dest, flags)
-        counts = np.bincount(flags, minlength=4)
-        keep = dest == me
-        send = np.flatnonzero(~keep & (dest >= 0))
-        if len(send):
-            send = send[np.argsort(dest[send], kind="stable")]
-        sendcounts = np.bincount(dest[send], minlength=comm.size).astype(np.int64)
+        geometry = (self.grid.dim, self._origin, self._length, self.grid.h, self._periodic)
+        tables = (self._tabs[0], self._tabs[1], self._tabs[2], self._rank_of)
+        if all_home(pos, n, *geometry, *tables, me):
+            # Nothing left this block (the usual step): no per-particle arrays; the
+            # collectives below are still reached (other ranks may send to us).
+            counts = np.zeros(4, dtype=np.int64)
+            keep = None
+            send = np.empty(0, dtype=np.int64)
+            sendcounts = np.zeros(comm.size, dtype=np.int64)
+        else:
+            dest = np.empty(n, dtype=np.int64)
+            flags = np.empty(n, dtype=np.int8)
+            classify(pos, n, *geometry, self.out_of_domain == "clamp", *tables, dest, flags)
+            counts = np.bincount(flags, minlength=4)
+            keep = dest == me
+            send = np.flatnonzero(~keep & (dest >= 0))
+            if len(send):
+                send = send[np.argsort(dest[send], kind="stable")]
+            sendcounts = np.bincount(dest[send], minlength=comm.size).astype(np.int64)
         sendbuf = self._pack(send)
         recvbuf = self._exchange(sendbuf, sendcounts)
         if len(send) or len(recvbuf) or counts[REMOVED] or counts[NONFINITE]:
-            self._rebuild(keep, recvbuf)
+            self._rebuild(np.ones(n, dtype=np.bool_) if keep is None else keep, recvbuf)
         local = np.array([counts[CLAMPED], counts[REMOVED] + counts[NONFINITE], counts[NONFINITE],
                           len(send)], dtype=np.int64)
         total = np.empty_like(local)
@@ -528,11 +536,11 @@ class Particles:
         SolverError (the positions are still advanced, with clamped samples). Does not
         migrate: call migrate() afterwards.
         """
-        from hybrid_mp.kernels.particles import advect_rk2
+        from hybrid_mp.kernels.particles import advect_rk2, mac_axes_shared
 
         (u, v, w), org = self._mac_geometry(velocity)
         outside = advect_rk2(u, v, w, org, self.grid.h, self.grid.dim, self._cols["positions"],
-                             self._n, float(dt))
+                             self._n, float(dt), mac_axes_shared(u, v, w, org, self.grid.dim))
         total = self.comm.allreduce(int(outside))
         if total:
             raise SolverError(

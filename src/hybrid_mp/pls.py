@@ -88,6 +88,7 @@ class ParticleLevelSet(LevelSet):
         self.rmin_cells, self.rmax_cells = ls["radius_min"], ls["radius_max"]
         self._escaped_total = 0
         self._phip = self._phim = None  # phi+ / phi- of the corrections (reused)
+        self._index = None  # the escaped markers' indices (reused scratch)
 
     # -- setup / restart -------------------------------------------------------------------
     def setup(self, state, restart=False):
@@ -185,8 +186,9 @@ class ParticleLevelSet(LevelSet):
     def _correct(self, phi, ghosts):
         """One error correction of phi from own and ghost escaped markers (returns local count).
 
-        Only the owned cells of the escaped markers' interpolation stencils can change: the
-        markers' phi is sampled (`kernels.pls.sample_phi`), phi+ / phi- start as phi on the
+        Only the owned cells of the escaped markers' interpolation stencils can change: one
+        pass over the markers finds the escaped ones (`kernels.pls.escaped`: phi sampled,
+        no per-marker temporaries), phi+ / phi- start as phi on the
         stencil cells of the escaped ones (sign phi(x_p) < -radius), `kernels.pls.correct`
         (given only those markers) updates them there and they are merged there. The result
         is that of the whole-array correction; the cost follows the markers, not the grid."""
@@ -198,10 +200,12 @@ class ParticleLevelSet(LevelSet):
         for s in (self.markers, ghosts):
             if s is None or not s.count:
                 continue
-            v = np.empty(s.count)
-            K.sample_phi(d, self.org, g.h, s.positions, s.count, v)
-            esc = np.flatnonzero(s["sign"] * v < -s["radius"])
-            if esc.size:
+            if self._index is None or len(self._index) < s.count:
+                self._index = np.empty(s.count + s.count // 4, dtype=np.int64)
+            m = K.escaped(d, self.org, g.h, s.positions, s["sign"], s["radius"], s.count,
+                          self._index)
+            if m:
+                esc = self._index[:m]
                 pos = np.ascontiguousarray(s.positions[esc])
                 sets.append((pos, s["sign"][esc], s["radius"][esc]))
                 cells.append(self._stencil_cells(pos, g))
@@ -239,11 +243,13 @@ class ParticleLevelSet(LevelSet):
     def _hand_over(self, state, vel, t):
         """Take out markers still escaped; adjust the radii of the others. Collective."""
         m, phi = self.markers, state.fields[self.phi_key]
-        flags = np.zeros(m.count, dtype=np.int8)
+        out = np.empty(m.count, dtype=np.bool_)
         radius = m["radius"]
         n_air, n_water = K.classify(phi.data, self.org, phi.grid.h, m.positions, m["sign"], radius,
-                                    m.count, self.rmin, self.rmax, self.escape, flags)
-        out = flags.astype(bool)
+                                    m.count, self.rmin, self.rmax, self.escape, out)
+        if not n_air + n_water:
+            self._append_escaped(None)  # collective
+            return 0, 0
         air = out & (m["sign"] > 0)
         new = None
         if air.any():

@@ -17,6 +17,26 @@ from hybrid_mp.kernels import jit, numba  # noqa: F401  (jit first: sets the per
 inline = numba.njit(inline="always")
 kernel = numba.njit(cache=True, nogil=True, fastmath=False, _nrt=False)
 
+
+@inline
+def _proc(x, lo, inv_h, tab):
+    """Process coordinate of position x along an axis (cell index clamped into the table)."""
+    c = np.int64(np.floor((x - lo) * inv_h))
+    if c < 0:
+        c = 0
+    elif c >= tab.shape[0]:
+        c = tab.shape[0] - 1
+    return tab[c]
+
+
+@inline
+def _owner(pos, p, dim, origin, inv_h, tab_x, tab_y, tab_z, rank_of):
+    """The rank whose block holds particle p (its position already wrapped or clamped)."""
+    c1 = _proc(pos[p, 1], origin[1], inv_h, tab_y) if dim > 1 else 0
+    c2 = _proc(pos[p, 2], origin[2], inv_h, tab_z) if dim > 2 else 0
+    return rank_of[c2, c1, _proc(pos[p, 0], origin[0], inv_h, tab_x)]
+
+
 # classify() flags
 KEEP, CLAMPED, REMOVED, NONFINITE = 0, 1, 2, 3
 
@@ -31,9 +51,6 @@ def classify(pos, n, dim, origin, length, h, periodic, clamp, tab_x, tab_y, tab_
     inv_h = 1.0 / h
     for p in range(n):
         flag = KEEP
-        c0 = 0
-        c1 = 0
-        c2 = 0
         for d in range(dim):
             x = pos[p, d]
             if not np.isfinite(x):
@@ -59,23 +76,35 @@ def classify(pos, n, dim, origin, length, h, periodic, clamp, tab_x, tab_y, tab_
                     else:
                         flag = REMOVED
                         break
-            c = np.int64(np.floor((x - lo) * inv_h))
-            nd = tab_x.shape[0] if d == 0 else (tab_y.shape[0] if d == 1 else tab_z.shape[0])
-            if c < 0:
-                c = 0
-            elif c >= nd:
-                c = nd - 1
-            if d == 0:
-                c0 = tab_x[c]
-            elif d == 1:
-                c1 = tab_y[c]
-            else:
-                c2 = tab_z[c]
         flags[p] = flag
         if flag == REMOVED or flag == NONFINITE:
             dest[p] = -1
         else:
-            dest[p] = rank_of[c2, c1, c0]
+            dest[p] = _owner(pos, p, dim, origin, inv_h, tab_x, tab_y, tab_z, rank_of)
+
+
+@kernel
+def all_home(pos, n, dim, origin, length, h, periodic, tab_x, tab_y, tab_z, rank_of, me):
+    """True when `classify` would change nothing and send nothing: every position is finite,
+    inside the domain (no wrap, clamp or removal) and in rank `me`'s block. The same
+    arithmetic as classify (so never True where classify would move a particle); stops at
+    the first particle that is not home. Writes nothing."""
+    inv_h = 1.0 / h
+    for p in range(n):
+        for d in range(dim):
+            x = pos[p, d]
+            if not np.isfinite(x):
+                return False
+            lo = origin[d]
+            if periodic[d]:
+                r = x - lo
+                if r < 0.0 or r >= length[d]:
+                    return False
+            elif x < lo or x >= lo + length[d]:
+                return False
+        if _owner(pos, p, dim, origin, inv_h, tab_x, tab_y, tab_z, rank_of) != me:
+            return False
+    return True
 
 
 @kernel
@@ -153,11 +182,68 @@ def sample_mac(u, v, w, org, h, dim, pos, n, out):
     return outside
 
 
+@inline
+def _lerp3(a, i, j, k, fx, fy, fz):
+    """_trilinear's interpolation (the same operations in the same order) at a known stencil."""
+    c00 = a[k, j, i] + fx * (a[k, j, i + 1] - a[k, j, i])
+    c10 = a[k, j + 1, i] + fx * (a[k, j + 1, i + 1] - a[k, j + 1, i])
+    c01 = a[k + 1, j, i] + fx * (a[k + 1, j, i + 1] - a[k + 1, j, i])
+    c11 = a[k + 1, j + 1, i] + fx * (a[k + 1, j + 1, i + 1] - a[k + 1, j + 1, i])
+    c0 = c00 + fy * (c10 - c00)
+    c1 = c01 + fy * (c11 - c01)
+    return c0 + fz * (c1 - c0)
+
+
+@inline
+def _lerp2(a, i, j, fx, fy):
+    c00 = a[0, j, i] + fx * (a[0, j, i + 1] - a[0, j, i])
+    c10 = a[0, j + 1, i] + fx * (a[0, j + 1, i + 1] - a[0, j + 1, i])
+    return c00 + fy * (c10 - c00)
+
+
+@inline
+def _velocity_shared(u, v, w, org, h, dim, x, y, z):
+    """_velocity with the axis lookups shared: along axis d the two components other than d
+    have the same origin and length (cell-centred alignment, see `mac_axes_shared`), so each
+    axis needs two lookups (face-aligned, centred) instead of three. Bit-identical."""
+    nzu, nyu, nxu = u.shape
+    nyv, nxv = v.shape[1], v.shape[2]
+    i_f, fx_f, o1 = _axis(x, org[0, 0], h, nxu)  # u along x
+    i_c, fx_c, o2 = _axis(x, org[1, 0], h, nxv)  # v (and w) along x
+    j_f, fy_f, o3 = _axis(y, org[1, 1], h, nyv)  # v along y
+    j_c, fy_c, o4 = _axis(y, org[0, 1], h, nyu)  # u (and w) along y
+    if dim == 3:
+        k_f, fz_f, o5 = _axis(z, org[2, 2], h, w.shape[0])  # w along z
+        k_c, fz_c, o6 = _axis(z, org[0, 2], h, nzu)  # u (and v) along z
+        vx = _lerp3(u, i_f, j_c, k_c, fx_f, fy_c, fz_c)
+        vy = _lerp3(v, i_c, j_f, k_c, fx_c, fy_f, fz_c)
+        vz = _lerp3(w, i_c, j_c, k_f, fx_c, fy_c, fz_f)
+        return vx, vy, vz, o1 or o2 or o3 or o4 or o5 or o6
+    return _lerp2(u, i_f, j_c, fx_f, fy_c), _lerp2(v, i_c, j_f, fx_c, fy_f), 0.0, o1 or o2 or o3 or o4
+
+
+def mac_axes_shared(u, v, w, org, dim):
+    """True when _velocity_shared equals _velocity: along each axis d the components other
+    than d have the same local origin and array length (always so on one DMDA partition)."""
+    if dim == 2:
+        return True
+    return (org[1, 0] == org[2, 0] and v.shape[2] == w.shape[2] and org[0, 1] == org[2, 1]
+            and u.shape[1] == w.shape[1] and org[0, 2] == org[1, 2] and u.shape[0] == v.shape[0])
+
+
+@inline
+def _mac_sample(u, v, w, org, h, dim, shared, x, y, z):
+    if shared:
+        return _velocity_shared(u, v, w, org, h, dim, x, y, z)
+    return _velocity(u, v, w, org, h, dim, x, y, z)
+
+
 @kernel
-def advect_rk2(u, v, w, org, h, dim, pos, n, dt):
+def advect_rk2(u, v, w, org, h, dim, pos, n, dt, shared):
     """Midpoint RK2 in a frozen MAC field, in place: x += dt u(x + dt/2 u(x)).
 
     Returns the number of particles for which a sample left the ghosted block (clamped).
+    `shared` (from `mac_axes_shared`): the samples share their axis lookups (same result).
     """
     outside = 0
     half = 0.5 * dt
@@ -165,8 +251,9 @@ def advect_rk2(u, v, w, org, h, dim, pos, n, dt):
         x = pos[p, 0]
         y = pos[p, 1]
         z = pos[p, 2]
-        vx, vy, vz, o1 = _velocity(u, v, w, org, h, dim, x, y, z)
-        vx, vy, vz, o2 = _velocity(u, v, w, org, h, dim, x + half * vx, y + half * vy, z + half * vz)
+        vx, vy, vz, o1 = _mac_sample(u, v, w, org, h, dim, shared, x, y, z)
+        vx, vy, vz, o2 = _mac_sample(u, v, w, org, h, dim, shared, x + half * vx, y + half * vy,
+                                     z + half * vz)
         pos[p, 0] = x + dt * vx
         pos[p, 1] = y + dt * vy
         if dim == 3:

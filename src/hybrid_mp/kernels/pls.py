@@ -6,6 +6,11 @@ org + (i, j, k) h. Markers are rows of `pos` (n, 3) (z = 0 in 2D) with `sign` (+
 -1 water) and `radius`. Owned cells are the local index box own[0]:own[1], own[2]:own[3],
 own[4]:own[5] (x, y, z).
 
+The kernels allocate nothing and are compiled without numba's reference counting
+(`kernels.particles.kernel`, `_nrt=False`): with it numba leaves atomic incref/decref calls
+around every array-taking helper inside the loops (a phi sample at the markers cost 28 ns per
+marker with them, 10 ns without; results are bit-identical).
+
 Random numbers are counter based (splitmix64 of cell index, step, slot and draw), so a
 marker seeded in a cell at a step is the same on any number of ranks.
 """
@@ -13,7 +18,7 @@ marker seeded in a cell at a step is the same on any number of ranks.
 import numpy as np
 
 from hybrid_mp.kernels import jit, numba  # noqa: F401  (jit first: sets the per-rank cache)
-from hybrid_mp.kernels.particles import _trilinear
+from hybrid_mp.kernels.particles import _trilinear, inline, kernel
 
 _GOLD = np.uint64(0x9E3779B97F4A7C15)
 _M1 = np.uint64(0xBF58476D1CE4E5B9)
@@ -38,7 +43,7 @@ def uniform(cell, step, slot, draw):
     return np.float64(x >> np.uint64(11)) * (1.0 / 9007199254740992.0)
 
 
-@jit
+@kernel
 def sample_phi(phi, org, h, pos, n, out):
     """out[p] = phi interpolated (tri/bilinearly) at pos[p]; returns points outside the block."""
     outside = 0
@@ -50,7 +55,20 @@ def sample_phi(phi, org, h, pos, n, out):
     return outside
 
 
-@jit
+@kernel
+def escaped(phi, org, h, pos, sign, radius, n, out):
+    """The markers that have escaped (sign * phi(x_p) < -radius, phi sampled as sample_phi):
+    their indices, ascending, in out[:m]; returns m. One pass, no per-marker temporaries."""
+    m = 0
+    for p in range(n):
+        v = _trilinear(phi, org, h, pos[p, 0], pos[p, 1], pos[p, 2])[0]
+        if sign[p] * v < -radius[p]:
+            out[m] = p
+            m += 1
+    return m
+
+
+@inline
 def _grad(phi, org, h, dim, x, y, z):
     """Unit normal grad phi / |grad phi| of the interpolant (central differences, +-h/2)."""
     e = 0.5 * h
@@ -65,7 +83,7 @@ def _grad(phi, org, h, dim, x, y, z):
     return gx / g, gy / g, gz / g
 
 
-@jit
+@kernel
 def correct(phi, org, h, dim, own, pos, sign, radius, n, phip, phim):
     """Enright's phi+ / phi- from escaped markers, on owned cells.
 
@@ -116,7 +134,7 @@ def correct(phi, org, h, dim, own, pos, sign, radius, n, phip, phim):
     return used
 
 
-@jit
+@kernel
 def merge(phi, phip, phim, own):
     """phi = phip where |phip| <= |phim|, else phim, on owned cells; returns cells changed."""
     changed = 0
@@ -132,7 +150,7 @@ def merge(phi, phip, phim, own):
     return changed
 
 
-@jit
+@kernel
 def classify(phi, org, h, pos, sign, radius, n, rmin, rmax, escape, out):
     """out[p] = 1 for markers escaped by more than `escape` (sign * phi(x_p) < -escape, taken
     out of the level set), else 0. Markers not escaped (sign * phi >= -radius) get radius =
@@ -155,7 +173,7 @@ def classify(phi, org, h, pos, sign, radius, n, rmin, rmax, escape, out):
     return npos, nneg
 
 
-@jit
+@kernel
 def band_cells(phi, own, width, mask):
     """mask[k, j, i] (owned shape) = 1 where |phi| < width; returns the count."""
     c = 0
@@ -168,7 +186,7 @@ def band_cells(phi, own, width, mask):
     return c
 
 
-@jit
+@inline
 def _cell(x, o, inv, start, n):
     g = np.int64(np.floor((x - o) * inv)) - start
     if g < 0:
@@ -178,7 +196,7 @@ def _cell(x, o, inv, start, n):
     return g
 
 
-@jit
+@kernel
 def count_cells(pos, n, dim, origin, h, start, shape, mask, target, counts, delete):
     """Per owned cell: markers in it (counts, owned shape [k, j, i]). delete[p] = 1 for markers
     in cells outside the band (mask 0) and for the markers beyond the first `target` of a cell
@@ -195,7 +213,7 @@ def count_cells(pos, n, dim, origin, h, start, shape, mask, target, counts, dele
             counts[k, j, i] += 1
 
 
-@jit
+@kernel
 def seed(phi, org, h, dim, own, start, nglobal, mask, counts, target, step, band, rmin, rmax,
          origin, lo, hi, out_pos, out_sign, out_radius, out_key):
     """New markers in owned band cells (mask 1) with counts < target, slots counts..target-1.
