@@ -390,8 +390,11 @@ def case_sequence(dim, outdir):
         p["radius"][:] += 0.5 * f
         p.migrate()
         log.append((p.stats["removed"], p.stats["clamped"]))
-        p.advect(vel, 0.02)
-        p.migrate()
+        if step % 2:
+            p.advect(vel, 0.02)
+            p.migrate()
+        else:
+            p.advect(vel, 0.02, migrate=True)  # migrate's "all home" pass skipped when it can be
         if step == 4:
             # markers seeded "per cell" by the rank owning the cell: keys make ids rank-independent
             glob = random_in(np.random.default_rng(33), lo, hi, 300, dim)
@@ -568,6 +571,36 @@ def test_advect_rk2_second_order():
                               rel[:, 0] * np.sin(a) + rel[:, 1] * np.cos(a)], axis=1)
         errors.append(np.abs(p.positions[:, :2] - exact).max())
     assert 3.5 < errors[0] / errors[1] < 4.5 and 3.5 < errors[1] / errors[2] < 4.5, errors
+
+
+def test_advect_with_migrate_equals_advect_then_migrate():
+    """advect(migrate=True) skips migrate's own "did any leave" pass when the kernel saw every
+    new position well inside the block; the result must be that of advect + migrate, with
+    steps where nothing leaves and steps where particles wrap or leave through the wall."""
+    from hybrid_mp.particles import Particles
+
+    g = make_grid(3)
+    vel = g.new_velocity()
+    vel.set_from(analytic_velocity, 0.0)
+    vel.update_ghosts()
+    lo, hi = domain(g)
+    x = random_in(np.random.default_rng(5), lo, hi, 3000, 3)
+    a = Particles(g, ATTRS, DTYPES, out_of_domain="remove")
+    b = Particles(g, ATTRS, DTYPES, out_of_domain="remove")
+    for p in (a, b):
+        p.add(x, radius=np.arange(len(x), dtype=float))
+        p.migrate()
+    wrapped = 0
+    for dt in (1e-4, 1e-4, 0.05, 1e-4, 0.2, 0.2, 0.2, 1e-4):
+        before = a.positions.copy()
+        a.advect(vel, dt)
+        sa = dict(a.migrate())
+        sb = b.advect(vel, dt, migrate=True)
+        assert sa == sb
+        assert np.array_equal(a.ids, b.ids) and np.array_equal(a.positions, b.positions)
+        assert np.array_equal(a["radius"], b["radius"])
+        wrapped += int((np.abs(a.positions - before) > 0.5).sum())  # across a periodic seam
+    assert wrapped > 0 and a.count == len(x)
 
 
 def test_advect_outside_ghosts_is_an_error():

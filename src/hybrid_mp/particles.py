@@ -164,6 +164,15 @@ class Particles:
                 self._block_hi[r, d] = g.origin[d] + starts[d][pc[d] + 1] * g.h
         if (self._rank_of < 0).any():
             raise RuntimeError("particles: the DMDA blocks do not tile the process grid")
+        # This rank's block shrunk by a margin far above rounding: a position strictly inside
+        # it is home for `kernels.particles.classify` (no wrap, clamp or send), so `advect`
+        # can tell migrate that nothing left without the exact per-particle owner lookup.
+        me = self.comm.rank
+        self._safe_lo, self._safe_hi = np.full(3, -np.inf), np.full(3, np.inf)
+        for d in range(dim):
+            lo, hi = self._block_lo[me, d], self._block_hi[me, d]
+            tol = max(1e-6 * g.h, 1e6 * np.spacing(max(abs(lo), abs(hi))))
+            self._safe_lo[d], self._safe_hi[d] = lo + tol, hi - tol
 
     # -- storage -----------------------------------------------------------------------------
     def _columns(self):
@@ -333,7 +342,14 @@ class Particles:
         Periodic axes wrap first; beyond a wall a particle is clamped or removed (counted in
         stats "clamped"/"removed", global); NaN/inf positions are always removed (counted in
         "removed" and "nonfinite"). stats "sent"/"received" are this rank's, "crossed" global.
+        When no particle left this rank's block (one exact pass, `kernels.particles.all_home`)
+        no per-particle work follows; every rank still reaches the same collectives.
         """
+        return self._migrate(home=False)
+
+    def _migrate(self, home):
+        """migrate(); home=True: the caller knows every particle is inside this rank's block
+        (advect's safe-box count), so the all_home pass is skipped."""
         from hybrid_mp.kernels.particles import CLAMPED, NONFINITE, REMOVED, all_home, classify
 
         MPI = _mpi()
@@ -341,7 +357,7 @@ class Particles:
         pos = self._cols["positions"]
         geometry = (self.grid.dim, self._origin, self._length, self.grid.h, self._periodic)
         tables = (self._tabs[0], self._tabs[1], self._tabs[2], self._rank_of)
-        if all_home(pos, n, *geometry, *tables, me):
+        if home or all_home(pos, n, *geometry, *tables, me):
             # Nothing left this block (the usual step): no per-particle arrays; the
             # collectives below are still reached (other ranks may send to us).
             counts = np.zeros(4, dtype=np.int64)
@@ -527,26 +543,31 @@ class Particles:
             raise SolverError(f"{self.name}: {outside} sample points outside the ghosted block")
         return out
 
-    def advect(self, velocity, dt):
+    def advect(self, velocity, dt, migrate=False):
         """Collective: move every particle by midpoint RK2 through the frozen MAC `velocity`.
 
         The velocity's ghosts must be up to date; particles must have been migrated and move
         less than the ghost width in one step (the stencil must stay in the ghosted block).
         If one rank finds a particle whose samples leave the block, every rank raises
-        SolverError (the positions are still advanced, with clamped samples). Does not
-        migrate: call migrate() afterwards.
+        SolverError (the positions are still advanced, with clamped samples). migrate=False:
+        does not migrate (call migrate() afterwards); migrate=True: migrates and returns its
+        stats, skipping migrate's own "did any particle leave" pass when the advection kernel
+        saw every new position well inside this rank's block (the same result).
         """
         from hybrid_mp.kernels.particles import advect_rk2, mac_axes_shared
 
         (u, v, w), org = self._mac_geometry(velocity)
-        outside = advect_rk2(u, v, w, org, self.grid.h, self.grid.dim, self._cols["positions"],
-                             self._n, float(dt), mac_axes_shared(u, v, w, org, self.grid.dim))
+        outside, away = advect_rk2(u, v, w, org, self.grid.h, self.grid.dim,
+                                   self._cols["positions"], self._n, float(dt),
+                                   mac_axes_shared(u, v, w, org, self.grid.dim),
+                                   self._safe_lo, self._safe_hi)
         total = self.comm.allreduce(int(outside))
         if total:
             raise SolverError(
                 f"{self.name}: {total} particles left the ghosted velocity block in one RK2 step "
                 f"(dt = {dt:g}): reduce dt or widen the ghosts"
             )
+        return self._migrate(home=away == 0) if migrate else None
 
     # -- output / checkpoint -----------------------------------------------------------------
     def particle_set(self):

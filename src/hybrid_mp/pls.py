@@ -8,7 +8,7 @@ base grid (same partition) and are advected in the base velocity. Markers are a 
 `sign` (int8: +1 air, -1 water) and `radius`. Per step, in Enright's order:
 
 1. advect phi (the configured advection scheme) and the markers (midpoint RK2 in the MAC
-   velocity, `Particles.advect`, then `migrate`: markers cross rank boundaries there);
+   velocity, `Particles.advect(migrate=True)`: markers cross rank boundaries there);
    inflow water is added and air markers inside it dropped;
 2. correct phi with the escaped markers (sign * phi(x_p) < -radius): every escaped marker
    gives phi_p = sign (r_p - |x - x_p|) at the cell centres of its interpolation stencil,
@@ -149,8 +149,7 @@ class ParticleLevelSet(LevelSet):
         self._start_step(state)
         self.advect_phi(state, phi, dt)
         clock("advect_phi")
-        self.markers.advect(vel, dt)
-        self.markers.migrate()
+        self.markers.advect(vel, dt, migrate=True)
         clock("advect_markers")
         if self._add_inflow_water(state, t_new):
             phi.update_ghosts()

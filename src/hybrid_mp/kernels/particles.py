@@ -239,13 +239,15 @@ def _mac_sample(u, v, w, org, h, dim, shared, x, y, z):
 
 
 @kernel
-def advect_rk2(u, v, w, org, h, dim, pos, n, dt, shared):
+def advect_rk2(u, v, w, org, h, dim, pos, n, dt, shared, safe_lo, safe_hi):
     """Midpoint RK2 in a frozen MAC field, in place: x += dt u(x + dt/2 u(x)).
 
-    Returns the number of particles for which a sample left the ghosted block (clamped).
-    `shared` (from `mac_axes_shared`): the samples share their axis lookups (same result).
+    Returns (particles for which a sample left the ghosted block (clamped), particles whose
+    new position is not strictly inside the box safe_lo..safe_hi (NaN counts)). `shared`
+    (from `mac_axes_shared`): the samples share their axis lookups (the same result).
     """
     outside = 0
+    away = 0
     half = 0.5 * dt
     for p in range(n):
         x = pos[p, 0]
@@ -254,13 +256,19 @@ def advect_rk2(u, v, w, org, h, dim, pos, n, dt, shared):
         vx, vy, vz, o1 = _mac_sample(u, v, w, org, h, dim, shared, x, y, z)
         vx, vy, vz, o2 = _mac_sample(u, v, w, org, h, dim, shared, x + half * vx, y + half * vy,
                                      z + half * vz)
-        pos[p, 0] = x + dt * vx
-        pos[p, 1] = y + dt * vy
+        x = x + dt * vx
+        y = y + dt * vy
+        pos[p, 0] = x
+        pos[p, 1] = y
         if dim == 3:
-            pos[p, 2] = z + dt * vz
+            z = z + dt * vz
+            pos[p, 2] = z
         if o1 or o2:
             outside += 1
-    return outside
+        if not (x > safe_lo[0] and x < safe_hi[0] and y > safe_lo[1] and y < safe_hi[1]
+                and z > safe_lo[2] and z < safe_hi[2]):
+            away += 1
+    return outside, away
 
 
 @kernel
