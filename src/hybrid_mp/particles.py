@@ -474,13 +474,14 @@ class Particles:
             error = f"{self.name}.ghosts: ranks pass different widths {widths}"
         _raise_collective(comm, error)
 
+        from hybrid_mp.kernels.particles import not_interior
+
         dim, me = g.dim, comm.rank
-        pos = self.positions[:, :dim]
-        lo, hi = self._block_lo[me, :dim], self._block_hi[me, :dim]
-        inside = np.all((pos >= lo) & (pos < hi), axis=1)
-        interior = inside & np.all((pos > lo + width) & (pos < hi - width), axis=1)
-        cidx = np.flatnonzero(~interior)
-        cpos = pos[cidx]
+        # candidates: particles not farther than width inside this rank's block (a kernel)
+        cidx = np.empty(self._n, dtype=np.int64)
+        cidx = cidx[: not_interior(self.positions, self._n, dim, self._block_lo[me],
+                                   self._block_hi[me], width, cidx)]
+        cpos = self.positions[cidx, :dim]
         shifts_per_axis = [
             (-self._length[d], 0.0, self._length[d]) if self._periodic[d] else (0.0,) for d in range(dim)
         ]

@@ -108,6 +108,22 @@ def all_home(pos, n, dim, origin, length, h, periodic, tab_x, tab_y, tab_z, rank
 
 
 @kernel
+def not_interior(pos, n, dim, lo, hi, width, out):
+    """Indices (ascending, in out[:m]; returns m) of the particles not strictly inside the box
+    lo + width .. hi - width on every axis (NaN counts as not inside): the candidates for
+    other ranks' ghosts. One pass, no per-particle temporaries."""
+    m = 0
+    for p in range(n):
+        for d in range(dim):
+            x = pos[p, d]
+            if not (x > lo[d] + width and x < hi[d] - width):
+                out[m] = p
+                m += 1
+                break
+    return m
+
+
+@kernel
 def compact_rows(a, n, keep):
     """Move rows a[p] with keep[p] to the front, in order (in place); returns the new count."""
     w = 0
