@@ -53,10 +53,37 @@ def test_escaped_marker_correction_and_merge():
     assert np.allclose(phi[0, 2:4, 2:4], 0.5 - d)  # max(-2, r - d): the sphere appears
     assert (phi[0, :2] == -2).all() and (phi[0, 4:] == -2).all()
     out = np.zeros(2, dtype=np.int8)
-    assert classify(phi, org, h, pos, sign, radius, 2, 0.1, 0.5, 1.0, out) == (0, 0)
-    assert classify(phi, org, h, pos, sign, radius, 2, 0.1, 0.5, 0.0, out) == (1, 0)
+    none = np.empty(0)
+    assert classify(phi, org, h, pos, sign, radius, 2, 0.1, 0.5, 1.0, out, none, False) == (0, 0)
+    assert classify(phi, org, h, pos, sign, radius, 2, 0.1, 0.5, 0.0, out, none, False) == (1, 0)
     assert list(out) == [1, 0]
     assert radius[1] == 0.5  # the water marker is 2 h inside: radius clamped to 0.5 h
+
+
+def test_escaped_search_and_classify_from_kept_samples():
+    """kernels.pls.escaped finds the markers the numpy test finds and keeps phi at them;
+    classify from those values equals classify sampling phi itself."""
+    from hybrid_mp.kernels.pls import classify, escaped, sample_phi
+
+    rng = np.random.default_rng(3)
+    phi = rng.standard_normal((8, 9, 10))
+    org, h, n = np.array([0.1, -0.2, 0.3]), 0.5, 4000
+    pos = org + rng.random((n, 3)) * 0.5 * np.array([9.0, 8.0, 7.0])
+    sign = np.where(rng.random(n) < 0.5, 1, -1).astype(np.int8)
+    radius = rng.random(n) * 0.6
+    v = np.empty(n)
+    sample_phi(phi, org, h, pos, n, v)
+    idx, kept = np.empty(n, dtype=np.int64), np.empty(n)
+    m = escaped(phi, org, h, pos, sign, radius, n, idx, kept, True)
+    assert m > 100 and np.array_equal(idx[:m], np.flatnonzero(sign * v < -radius))
+    assert np.array_equal(kept, v)
+    results = []
+    for values, sampled in ((np.empty(0), False), (kept, True)):
+        out, r = np.zeros(n, dtype=np.bool_), radius.copy()
+        counts = classify(phi, org, h, pos, sign, r, n, 0.05, 0.5, 0.3, out, values, sampled)
+        results.append((counts, out, r))
+    (c1, o1, r1), (c2, o2, r2) = results
+    assert c1 == c2 and c1[0] > 0 and np.array_equal(o1, o2) and np.array_equal(r1, r2)
 
 
 # -- whole runs ---------------------------------------------------------------------------

@@ -89,6 +89,8 @@ class ParticleLevelSet(LevelSet):
         self._escaped_total = 0
         self._phip = self._phim = None  # phi+ / phi- of the corrections (reused)
         self._index = None  # the escaped markers' indices (reused scratch)
+        self._samples = None  # phi at the markers, kept by the last correction of a step
+        self._no_samples = np.empty(0)  # (writable: the kernels' `values` when none are kept)
 
     # -- setup / restart -------------------------------------------------------------------
     def setup(self, state, restart=False):
@@ -156,15 +158,18 @@ class ParticleLevelSet(LevelSet):
             self._drop_air_in_inflow(state.grid, t_new)
         # other ranks' markers near the block (none on one rank without periodic axes)
         ghosts = self.markers.ghosts(2.0 * g.h) if g.petsc_ghosts else None
-        corrected = self._correct(phi, ghosts)
-        clock("correct")
         reinit = self.reinit_every and (state.step + 1) % self.reinit_every == 0
+        # the last correction keeps phi at the markers: the hand-over reuses it when that
+        # correction changed phi nowhere (on no rank), instead of sampling phi again
+        corrected, changed = self._correct(phi, ghosts, keep_samples=not reinit)
+        clock("correct")
         if reinit:
             self.reinit_phi(phi)
             clock("reinit")
-            corrected += self._correct(phi, ghosts)
+            more, changed = self._correct(phi, ghosts, keep_samples=True)
+            corrected += more
             clock("correct")
-        n_air, n_water = self._hand_over(state, vel, t_new)
+        n_air, n_water = self._hand_over(state, vel, t_new, sampled=not changed)
         clock("hand_over")
         step = state.step + 1
         seeded = deleted = 0
@@ -182,45 +187,57 @@ class ParticleLevelSet(LevelSet):
         self._figures = self._measure_pls(state)
         self._figures["reinit"] = int(bool(reinit))
 
-    def _correct(self, phi, ghosts):
-        """One error correction of phi from own and ghost escaped markers (returns local count).
+    def _correct(self, phi, ghosts, keep_samples=False):
+        """One error correction of phi from own and ghost escaped markers. Collective.
 
-        Only the owned cells of the escaped markers' interpolation stencils can change: one
-        pass over the markers finds the escaped ones (`kernels.pls.escaped`: phi sampled,
-        no per-marker temporaries), phi+ / phi- start as phi on the
-        stencil cells of the escaped ones (sign phi(x_p) < -radius), `kernels.pls.correct`
-        (given only those markers) updates them there and they are merged there. The result
-        is that of the whole-array correction; the cost follows the markers, not the grid."""
+        Returns (escaped markers used here, whether phi changed on any rank). phi's ghosts
+        must be up to date on entry (advect and reinit leave them so). Only the owned cells
+        of the escaped markers' interpolation stencils can change: one pass over the markers
+        finds the escaped ones (`kernels.pls.escaped`: phi sampled, no per-marker
+        temporaries; with keep_samples phi(x_p) of own markers is kept in self._samples),
+        phi+ / phi- start as phi on the stencil cells of the escaped ones (sign phi(x_p) <
+        -radius), `kernels.pls.correct` (given only those markers) updates them there and
+        they are merged there. The result is that of the whole-array correction; the cost
+        follows the markers, not the grid. When no rank found an escaped marker, phi is left
+        as it is and its ghosts are not refreshed again."""
+        from mpi4py import MPI
+
         g, d = phi.grid, phi.data
         if self._phip is None or self._phip.shape != d.shape:
             self._phip, self._phim = np.empty_like(d), np.empty_like(d)
         phip, phim = self._phip, self._phim
+        n = self.markers.count
+        if self._index is None or len(self._index) < max(n, ghosts.count if ghosts else 0):
+            size = max(n, ghosts.count if ghosts else 0)
+            self._index = np.empty(size + size // 4, dtype=np.int64)
+        if keep_samples and (self._samples is None or len(self._samples) < n):
+            self._samples = np.empty(n + n // 4)
         sets, cells = [], []
         for s in (self.markers, ghosts):
             if s is None or not s.count:
                 continue
-            if self._index is None or len(self._index) < s.count:
-                self._index = np.empty(s.count + s.count // 4, dtype=np.int64)
+            store = keep_samples and s is self.markers
             m = K.escaped(d, self.org, g.h, s.positions, s["sign"], s["radius"], s.count,
-                          self._index)
+                          self._index, self._samples if store else self._no_samples,
+                          store)
             if m:
                 esc = self._index[:m]
                 pos = np.ascontiguousarray(s.positions[esc])
                 sets.append((pos, s["sign"][esc], s["radius"][esc]))
                 cells.append(self._stencil_cells(pos, g))
-        if not sets:
-            phi.update_ghosts()
-            return 0
-        idx = np.unique(np.concatenate(cells))
-        phip.flat[idx] = phim.flat[idx] = d.flat[idx]
+        if not phi.grid.comm.allreduce(1 if sets else 0, op=MPI.MAX):
+            return 0, False
         used = 0
-        for pos, sign, radius in sets:
-            used += K.correct(d, self.org, g.h, g.dim, self.own, pos, sign, radius, len(pos),
-                              phip, phim)
-        a, b = phip.flat[idx], phim.flat[idx]
-        d.flat[idx] = np.where(np.abs(a) <= np.abs(b), a, b)  # `kernels.pls.merge`
+        if sets:
+            idx = np.unique(np.concatenate(cells))
+            phip.flat[idx] = phim.flat[idx] = d.flat[idx]
+            for pos, sign, radius in sets:
+                used += K.correct(d, self.org, g.h, g.dim, self.own, pos, sign, radius, len(pos),
+                                  phip, phim)
+            a, b = phip.flat[idx], phim.flat[idx]
+            d.flat[idx] = np.where(np.abs(a) <= np.abs(b), a, b)  # `kernels.pls.merge`
         phi.update_ghosts()
-        return int(used)
+        return int(used), True
 
     def _stencil_cells(self, pos, g):
         """Flat indices (into the ghosted array) of the owned cells of the 2^d interpolation
@@ -239,13 +256,18 @@ class ParticleLevelSet(LevelSet):
                     out.append(((k * ny + j) * nx + i)[ok])
         return np.concatenate(out)
 
-    def _hand_over(self, state, vel, t):
-        """Take out markers still escaped; adjust the radii of the others. Collective."""
+    def _hand_over(self, state, vel, t, sampled=False):
+        """Take out markers still escaped; adjust the radii of the others. Collective.
+
+        sampled: phi at the markers is self._samples (kept by the last correction, which
+        left phi unchanged), so it is not sampled again (`kernels.pls.classify`)."""
         m, phi = self.markers, state.fields[self.phi_key]
         out = np.empty(m.count, dtype=np.bool_)
         radius = m["radius"]
+        values = self._samples if sampled else self._no_samples
         n_air, n_water = K.classify(phi.data, self.org, phi.grid.h, m.positions, m["sign"], radius,
-                                    m.count, self.rmin, self.rmax, self.escape, out)
+                                    m.count, self.rmin, self.rmax, self.escape, out, values,
+                                    bool(sampled))
         if not n_air + n_water:
             self._append_escaped(None)  # collective
             return 0, 0

@@ -56,12 +56,15 @@ def sample_phi(phi, org, h, pos, n, out):
 
 
 @kernel
-def escaped(phi, org, h, pos, sign, radius, n, out):
+def escaped(phi, org, h, pos, sign, radius, n, out, values, store):
     """The markers that have escaped (sign * phi(x_p) < -radius, phi sampled as sample_phi):
-    their indices, ascending, in out[:m]; returns m. One pass, no per-marker temporaries."""
+    their indices, ascending, in out[:m]; returns m. With `store`, values[p] = phi(x_p) (for
+    `classify` when phi does not change afterwards). One pass, no temporaries."""
     m = 0
     for p in range(n):
         v = _trilinear(phi, org, h, pos[p, 0], pos[p, 1], pos[p, 2])[0]
+        if store:
+            values[p] = v
         if sign[p] * v < -radius[p]:
             out[m] = p
             m += 1
@@ -150,26 +153,36 @@ def merge(phi, phip, phim, own):
     return changed
 
 
+@inline
+def _judge(v, p, sign, radius, rmin, rmax, escape, out):
+    """classify's decision for marker p with phi(x_p) = v; returns 1 / -1 (air / water marker
+    taken out) or 0."""
+    sv = sign[p] * v
+    out[p] = 0
+    if sv < -escape:
+        out[p] = 1
+        return 1 if sign[p] > 0 else -1
+    if sv >= -radius[p]:
+        radius[p] = min(max(sv, rmin), rmax)
+    return 0
+
+
 @kernel
-def classify(phi, org, h, pos, sign, radius, n, rmin, rmax, escape, out):
+def classify(phi, org, h, pos, sign, radius, n, rmin, rmax, escape, out, values, sampled):
     """out[p] = 1 for markers escaped by more than `escape` (sign * phi(x_p) < -escape, taken
     out of the level set), else 0. Markers not escaped (sign * phi >= -radius) get radius =
     clamp(sign * phi(x_p), rmin, rmax); escaped ones keep theirs and go on correcting phi.
-    Returns (air markers out, water markers out)."""
+    phi(x_p) is sampled, or with `sampled` taken from values[p] (kept by `escaped` from the
+    same phi). Returns (air markers out, water markers out)."""
     npos = 0
     nneg = 0
     for p in range(n):
-        v, o = _trilinear(phi, org, h, pos[p, 0], pos[p, 1], pos[p, 2])
-        sv = sign[p] * v
-        out[p] = 0
-        if sv < -escape:
-            out[p] = 1
-            if sign[p] > 0:
-                npos += 1
-            else:
-                nneg += 1
-        elif sv >= -radius[p]:
-            radius[p] = min(max(sv, rmin), rmax)
+        v = values[p] if sampled else _trilinear(phi, org, h, pos[p, 0], pos[p, 1], pos[p, 2])[0]
+        j = _judge(v, p, sign, radius, rmin, rmax, escape, out)
+        if j > 0:
+            npos += 1
+        elif j < 0:
+            nneg += 1
     return npos, nneg
 
 
