@@ -573,6 +573,29 @@ def test_advect_rk2_second_order():
     assert 3.5 < errors[0] / errors[1] < 4.5 and 3.5 < errors[1] / errors[2] < 4.5, errors
 
 
+@pytest.mark.parametrize("h", [1 / 64, 0.3])
+def test_advect_kernel_variants_are_bit_identical(h):
+    """The RK2 kernel's shared axis lookups and, for a power-of-two h, its multiplications by
+    1 / h give exactly the per-component divisions' result (any h: exact_inverse is 0 else)."""
+    from hybrid_mp.kernels.particles import advect_rk2, exact_inverse
+
+    rng = np.random.default_rng(8)
+    n = 20, 21, 22
+    u, v, w = (rng.standard_normal((n[2] + (c == 2), n[1] + (c == 1), n[0] + (c == 0)))
+               for c in range(3))
+    org = np.full((3, 3), -1.5 * h) + np.diag([-0.5 * h] * 3) + 0.123
+    pos = org[0, 0] + 2 * h + rng.random((5000, 3)) * 15 * h
+    inf = np.full(3, np.inf)
+    results = []
+    for inv, shared in ((0.0, False), (0.0, True), (exact_inverse(h), True)):
+        p = pos.copy()
+        out = advect_rk2(u, v, w, org, h, inv, 3, p, len(p), 0.4 * h, shared, -inf, inf)
+        results.append((out, p))
+    assert (exact_inverse(h) > 0) == (h == 1 / 64)
+    for out, p in results[1:]:
+        assert out == results[0][0] and np.array_equal(p, results[0][1])
+
+
 def test_advect_with_migrate_equals_advect_then_migrate():
     """advect(migrate=True) skips migrate's own "did any leave" pass when the kernel saw every
     new position well inside the block; the result must be that of advect + migrate, with

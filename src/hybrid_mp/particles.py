@@ -555,10 +555,11 @@ class Particles:
         stats, skipping migrate's own "did any particle leave" pass when the advection kernel
         saw every new position well inside this rank's block (the same result).
         """
-        from hybrid_mp.kernels.particles import advect_rk2, mac_axes_shared
+        from hybrid_mp.kernels.particles import advect_rk2, exact_inverse, mac_axes_shared
 
         (u, v, w), org = self._mac_geometry(velocity)
-        outside, away = advect_rk2(u, v, w, org, self.grid.h, self.grid.dim,
+        h = self.grid.h
+        outside, away = advect_rk2(u, v, w, org, h, exact_inverse(h), self.grid.dim,
                                    self._cols["positions"], self._n, float(dt),
                                    mac_axes_shared(u, v, w, org, self.grid.dim),
                                    self._safe_lo, self._safe_hi)

@@ -10,6 +10,8 @@ Interpolation is trilinear (bilinear in 2D, where arrays are one layer thick and
 sample whose stencil is not inside the ghosted block is clamped to the block and counted.
 """
 
+import math
+
 import numpy as np
 
 from hybrid_mp.kernels import jit, numba  # noqa: F401  (jit first: sets the per-rank cache)
@@ -139,7 +141,18 @@ def compact_rows(a, n, keep):
 @inline
 def _axis(x, o, h, n):
     """Base index (clamped so the 2-point stencil fits in 0..n-1), fraction, and outside flag."""
-    t = (x - o) / h
+    return _axis_t((x - o) / h, n)
+
+
+@inline
+def _axis_inv(x, o, h, inv, n):
+    """_axis with (x - o) * inv for (x - o) / h when inv > 0: pass inv = 1 / h only when h is
+    a power of two (then both are the correctly rounded x / h: bit-identical), else 0."""
+    return _axis_t((x - o) * inv if inv > 0.0 else (x - o) / h, n)
+
+
+@inline
+def _axis_t(t, n):
     out = False
     if not (t >= 0.0):  # also NaN
         t = 0.0
@@ -218,24 +231,30 @@ def _lerp2(a, i, j, fx, fy):
 
 
 @inline
-def _velocity_shared(u, v, w, org, h, dim, x, y, z):
+def _velocity_shared(u, v, w, org, h, inv, dim, x, y, z):
     """_velocity with the axis lookups shared: along axis d the two components other than d
     have the same origin and length (cell-centred alignment, see `mac_axes_shared`), so each
-    axis needs two lookups (face-aligned, centred) instead of three. Bit-identical."""
+    axis needs two lookups (face-aligned, centred) instead of three; inv as in _axis_inv.
+    Bit-identical."""
     nzu, nyu, nxu = u.shape
     nyv, nxv = v.shape[1], v.shape[2]
-    i_f, fx_f, o1 = _axis(x, org[0, 0], h, nxu)  # u along x
-    i_c, fx_c, o2 = _axis(x, org[1, 0], h, nxv)  # v (and w) along x
-    j_f, fy_f, o3 = _axis(y, org[1, 1], h, nyv)  # v along y
-    j_c, fy_c, o4 = _axis(y, org[0, 1], h, nyu)  # u (and w) along y
+    i_f, fx_f, o1 = _axis_inv(x, org[0, 0], h, inv, nxu)  # u along x
+    i_c, fx_c, o2 = _axis_inv(x, org[1, 0], h, inv, nxv)  # v (and w) along x
+    j_f, fy_f, o3 = _axis_inv(y, org[1, 1], h, inv, nyv)  # v along y
+    j_c, fy_c, o4 = _axis_inv(y, org[0, 1], h, inv, nyu)  # u (and w) along y
     if dim == 3:
-        k_f, fz_f, o5 = _axis(z, org[2, 2], h, w.shape[0])  # w along z
-        k_c, fz_c, o6 = _axis(z, org[0, 2], h, nzu)  # u (and v) along z
+        k_f, fz_f, o5 = _axis_inv(z, org[2, 2], h, inv, w.shape[0])  # w along z
+        k_c, fz_c, o6 = _axis_inv(z, org[0, 2], h, inv, nzu)  # u (and v) along z
         vx = _lerp3(u, i_f, j_c, k_c, fx_f, fy_c, fz_c)
         vy = _lerp3(v, i_c, j_f, k_c, fx_c, fy_f, fz_c)
         vz = _lerp3(w, i_c, j_c, k_f, fx_c, fy_c, fz_f)
         return vx, vy, vz, o1 or o2 or o3 or o4 or o5 or o6
     return _lerp2(u, i_f, j_c, fx_f, fy_c), _lerp2(v, i_c, j_f, fx_c, fy_f), 0.0, o1 or o2 or o3 or o4
+
+
+def exact_inverse(h):
+    """1 / h when h is a power of two (x * (1 / h) == x / h exactly for every x), else 0."""
+    return 1.0 / h if h > 0 and math.frexp(h)[0] == 0.5 else 0.0
 
 
 def mac_axes_shared(u, v, w, org, dim):
@@ -248,19 +267,20 @@ def mac_axes_shared(u, v, w, org, dim):
 
 
 @inline
-def _mac_sample(u, v, w, org, h, dim, shared, x, y, z):
+def _mac_sample(u, v, w, org, h, inv, dim, shared, x, y, z):
     if shared:
-        return _velocity_shared(u, v, w, org, h, dim, x, y, z)
+        return _velocity_shared(u, v, w, org, h, inv, dim, x, y, z)
     return _velocity(u, v, w, org, h, dim, x, y, z)
 
 
 @kernel
-def advect_rk2(u, v, w, org, h, dim, pos, n, dt, shared, safe_lo, safe_hi):
+def advect_rk2(u, v, w, org, h, inv, dim, pos, n, dt, shared, safe_lo, safe_hi):
     """Midpoint RK2 in a frozen MAC field, in place: x += dt u(x + dt/2 u(x)).
 
     Returns (particles for which a sample left the ghosted block (clamped), particles whose
     new position is not strictly inside the box safe_lo..safe_hi (NaN counts)). `shared`
-    (from `mac_axes_shared`): the samples share their axis lookups (the same result).
+    (from `mac_axes_shared`): the samples share their axis lookups; inv = 1 / h for a power
+    of two h (`exact_inverse`, else 0): multiplications for the divisions (the same result).
     """
     outside = 0
     away = 0
@@ -269,9 +289,9 @@ def advect_rk2(u, v, w, org, h, dim, pos, n, dt, shared, safe_lo, safe_hi):
         x = pos[p, 0]
         y = pos[p, 1]
         z = pos[p, 2]
-        vx, vy, vz, o1 = _mac_sample(u, v, w, org, h, dim, shared, x, y, z)
-        vx, vy, vz, o2 = _mac_sample(u, v, w, org, h, dim, shared, x + half * vx, y + half * vy,
-                                     z + half * vz)
+        vx, vy, vz, o1 = _mac_sample(u, v, w, org, h, inv, dim, shared, x, y, z)
+        vx, vy, vz, o2 = _mac_sample(u, v, w, org, h, inv, dim, shared, x + half * vx,
+                                     y + half * vy, z + half * vz)
         x = x + dt * vx
         y = y + dt * vy
         pos[p, 0] = x
