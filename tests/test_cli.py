@@ -107,6 +107,42 @@ def test_bad_input_under_mpirun_is_one_line_and_does_not_hang():
     assert "Traceback" not in err
 
 
+FAILING_RANK = r'''
+import sys
+from mpi4py import MPI
+from hybrid_mp import cli, levelset
+
+step = levelset.LevelSet.step
+
+
+def failing_step(self, state, dt):  # a bug on one rank only, at step 3
+    if MPI.COMM_WORLD.rank == 1 and state.step == 3:
+        raise RuntimeError("a bug on rank 1")
+    return step(self, state, dt)
+
+
+levelset.LevelSet.step = failing_step
+sys.exit(cli.main(sys.argv[1:]))
+'''
+
+
+@pytest.mark.mpi
+def test_an_unexpected_error_on_one_rank_ends_the_job(tmp_path):
+    """An exception only one rank raises (a bug, not a collective UsageError / SolverError)
+    aborts the whole MPI job with its traceback instead of leaving the other rank waiting in
+    the next collective."""
+    from conftest import run
+
+    script = tmp_path / "failing_rank.py"
+    script.write_text(FAILING_RANK)
+    proc = run([script, "zalesak", "--set", "grid.resolution=32", "--set", "levelset.method=plain",
+                "--steps", "10", "--quiet", "--output", tmp_path / "out"],
+               nprocs=2, timeout=120, check=False)
+    print(proc.stderr[-600:])
+    assert proc.returncode != 0
+    assert "RuntimeError: a bug on rank 1" in proc.stderr
+
+
 def test_docs_list_every_config_key():
     from pathlib import Path
 

@@ -102,6 +102,23 @@ def main(argv=None):
         return 2
     except KeyboardInterrupt:
         return 130
+    except Exception:
+        # Not an error every rank reached together (those are UsageError / SolverError): the
+        # other ranks may be waiting in a collective, so end the whole job, not this rank.
+        import traceback
+
+        traceback.print_exc()
+        _abort_job(1)
+        return 1
+
+
+def _abort_job(status):
+    """MPI_Abort on COMM_WORLD when MPI is up with more than one rank (else nothing)."""
+    mpi = sys.modules.get("mpi4py.MPI")
+    if mpi is not None and mpi.Is_initialized() and not mpi.Is_finalized() \
+            and mpi.COMM_WORLD.size > 1:
+        sys.stderr.flush()
+        mpi.COMM_WORLD.Abort(status)
 
 
 def _main(argv):
