@@ -19,19 +19,23 @@ def final_fields(outdir):
             {k: f["meta"].attrs[k] for k in ("time", "step")}
 
 
-KINEMATIC = {
+RUNS = {
     "zalesak": ["--set", "grid.resolution=50", "--t-end", "157", "--frames", "2"],
     "deformation": ["--set", "grid.resolution=24", "--t-end", "0.75", "--frames", "3"],
+    # two-phase, a jet from an inflow patch at the open top: its level set is a distance
+    # constant along the jet, so neighbours tie (the reinitialisation's upwind decisions)
+    "pour": ["--set", "grid.resolution=32", "--t-end", "0.025", "--frames", "1",
+             "--set", "pressure.rtol=1e-12"],
 }
 
 
 @pytest.mark.mpi
-@pytest.mark.parametrize("scene", sorted(KINEMATIC))
+@pytest.mark.parametrize("scene", sorted(RUNS))
 def test_one_and_two_ranks_give_the_same_phi(scene, tmp_path):
     runs = {}
     for n in (1, 2):
         out = tmp_path / f"n{n}"
-        run_hybrid([scene, *KINEMATIC[scene], "--output", out, "--quiet"], nprocs=n, timeout=300)
+        run_hybrid([scene, *RUNS[scene], "--output", out, "--quiet"], nprocs=n, timeout=300)
         runs[n] = final_fields(out)
     (phi1, meta1), (phi2, meta2) = runs[1], runs[2]
     assert meta1["step"] == meta2["step"] and meta1["time"] == meta2["time"]

@@ -24,6 +24,8 @@ INF = np.inf
 # |grad phi| range within which `keep` holds an interface cell's value (see interface_init)
 KEEP_LO, KEEP_HI = 0.5, 2.0
 TINY = 5e-324
+# Upwind decisions of the second-order update need a margin above rounding (in cells).
+TIE = 1e-9
 
 
 NO_MASK = np.zeros((1, 1, 1), dtype=np.uint8)  # with fa = 0: no mask
@@ -174,12 +176,16 @@ def _update2(u, u1, kk, jj, ii, dim, h, a, sp, cand):
     its |u1| is smaller than the cell's (the next one only if smaller still). That fixes the
     dependency graph (acyclic, the first-order characteristics), so the sweeps reach one
     fixed point exactly, on any partition; deciding by the changing u let cells where
-    characteristics meet flip between two values from one sweep order to the next. Per axis
+    characteristics meet flip between two values from one sweep order to the next. "Smaller"
+    means by more than TIE h: u1 agrees between partitions to rounding only, and equal
+    neighbours are common (a distance constant along an axis), so an exact comparison let
+    rounding switch a stencil between first and second order (0.02 h apart on 2 ranks). Per axis
     the Godunov Hamiltonian takes the side with the larger slope (w - a) / sp at the
     solution w: the side is guessed, w solved, and the choice checked. a, sp (3) and cand
     (3, 4: per axis the lower and the upper side's value and spacing) are scratch."""
     s = -1.0 if u[kk, jj, ii] <= 0.0 else 1.0
     w1 = abs(u1[kk, jj, ii])
+    tie = TIE * h
     for axis in range(dim):
         for side in range(2):
             d = 1 if side else -1
@@ -192,8 +198,8 @@ def _update2(u, u1, kk, jj, ii, dim, h, a, sp, cand):
             else:
                 n1, n2 = u[kk + d, jj, ii], u[kk + 2 * d, jj, ii]
                 f1, f2 = u1[kk + d, jj, ii], u1[kk + 2 * d, jj, ii]
-            if s * f1 < w1:  # upwind by first order (a cell across the interface too)
-                av, spv = _side(s * n1, s * n2, s * f2 < s * f1)
+            if s * f1 < w1 - tie:  # upwind by first order (a cell across the interface too)
+                av, spv = _side(s * n1, s * n2, s * f2 < s * f1 - tie)
             else:
                 av, spv = INF, 1.0
             cand[axis, 2 * side] = av
