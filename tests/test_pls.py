@@ -48,7 +48,7 @@ def test_escaped_marker_correction_and_merge():
     radius = np.array([0.5, 0.5])
     phip, phim = phi.copy(), phi.copy()
     assert correct(phi, org, h, 2, own, pos, sign, radius, 2, phip, phim) == 1
-    merge(phi, phip, phim, own)
+    merge(phi, phip, phim, np.arange(phi.size))
     d = np.sqrt(0.5)  # centre of the marker's cell stencil to the marker
     assert np.allclose(phi[0, 2:4, 2:4], 0.5 - d)  # max(-2, r - d): the sphere appears
     assert (phi[0, :2] == -2).all() and (phi[0, 4:] == -2).all()

@@ -234,8 +234,7 @@ class ParticleLevelSet(LevelSet):
             for pos, sign, radius in sets:
                 used += K.correct(d, self.org, g.h, g.dim, self.own, pos, sign, radius, len(pos),
                                   phip, phim)
-            a, b = phip.flat[idx], phim.flat[idx]
-            d.flat[idx] = np.where(np.abs(a) <= np.abs(b), a, b)  # `kernels.pls.merge`
+            K.merge(d, phip, phim, idx)
         phi.update_ghosts()
         return int(used), True
 

@@ -16,3 +16,12 @@ os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 import numba  # noqa: E402
 
 jit = numba.njit(cache=True, nogil=True, fastmath=False)
+
+# Helpers are inlined at numba-IR level: as separate functions, every call taking an array
+# costs NRT reference-count calls, which made the kernels about 2x slower.
+inline = numba.njit(inline="always")
+
+# Kernels that allocate nothing are compiled without numba's reference-counting runtime
+# (NRT): even with inlined helpers numba leaves atomic incref/decref calls inside the loops
+# (measured: SL pass 56 ns/cell without NRT, 80-100 ns/cell with). Otherwise as `jit`.
+kernel = numba.njit(cache=True, nogil=True, fastmath=False, _nrt=False)

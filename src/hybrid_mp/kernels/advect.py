@@ -26,17 +26,7 @@ The per-point arithmetic is the same either way, so a visited point gets bit-ide
 
 import numpy as np
 
-from hybrid_mp.kernels import jit, numba  # noqa: F401  (jit: sets the per-rank cache)
-
-# Helpers are inlined at numba-IR level: as separate functions, every call taking an array
-# costs NRT reference-count calls, which made the kernels about 2x slower.
-inline = numba.njit(inline="always")
-
-# The kernels allocate nothing, so they are compiled without numba's reference-counting runtime
-# (NRT): even with inlined helpers numba leaves atomic incref/decref calls inside the loops
-# (measured: SL pass 56 ns/cell without NRT, 80-100 ns/cell with). Otherwise the same options as
-# `hybrid_mp.kernels.jit` (which is imported first, so the per-rank cache directory is set).
-kernel = numba.njit(cache=True, nogil=True, fastmath=False, _nrt=False)
+from hybrid_mp.kernels import inline, jit, kernel  # noqa: F401  (see there)
 
 
 @inline

@@ -14,10 +14,7 @@ import math
 
 import numpy as np
 
-from hybrid_mp.kernels import jit, numba  # noqa: F401  (jit first: sets the per-rank cache)
-
-inline = numba.njit(inline="always")
-kernel = numba.njit(cache=True, nogil=True, fastmath=False, _nrt=False)
+from hybrid_mp.kernels import inline, jit, kernel  # noqa: F401  (see there)
 
 
 @inline
@@ -169,22 +166,33 @@ def _axis_t(t, n):
 
 
 @inline
-def _trilinear(a, org, h, x, y, z):
-    nz, ny, nx = a.shape
-    i, fx, o1 = _axis(x, org[0], h, nx)
-    j, fy, o2 = _axis(y, org[1], h, ny)
-    if nz == 1:
-        c00 = a[0, j, i] + fx * (a[0, j, i + 1] - a[0, j, i])
-        c10 = a[0, j + 1, i] + fx * (a[0, j + 1, i + 1] - a[0, j + 1, i])
-        return c00 + fy * (c10 - c00), o1 or o2
-    k, fz, o3 = _axis(z, org[2], h, nz)
+def _lerp3(a, i, j, k, fx, fy, fz):
+    """Trilinear interpolation at a known stencil (i, j, k) with fractions (fx, fy, fz)."""
     c00 = a[k, j, i] + fx * (a[k, j, i + 1] - a[k, j, i])
     c10 = a[k, j + 1, i] + fx * (a[k, j + 1, i + 1] - a[k, j + 1, i])
     c01 = a[k + 1, j, i] + fx * (a[k + 1, j, i + 1] - a[k + 1, j, i])
     c11 = a[k + 1, j + 1, i] + fx * (a[k + 1, j + 1, i + 1] - a[k + 1, j + 1, i])
     c0 = c00 + fy * (c10 - c00)
     c1 = c01 + fy * (c11 - c01)
-    return c0 + fz * (c1 - c0), o1 or o2 or o3
+    return c0 + fz * (c1 - c0)
+
+
+@inline
+def _lerp2(a, i, j, fx, fy):
+    c00 = a[0, j, i] + fx * (a[0, j, i + 1] - a[0, j, i])
+    c10 = a[0, j + 1, i] + fx * (a[0, j + 1, i + 1] - a[0, j + 1, i])
+    return c00 + fy * (c10 - c00)
+
+
+@inline
+def _trilinear(a, org, h, x, y, z):
+    nz, ny, nx = a.shape
+    i, fx, o1 = _axis(x, org[0], h, nx)
+    j, fy, o2 = _axis(y, org[1], h, ny)
+    if nz == 1:
+        return _lerp2(a, i, j, fx, fy), o1 or o2
+    k, fz, o3 = _axis(z, org[2], h, nz)
+    return _lerp3(a, i, j, k, fx, fy, fz), o1 or o2 or o3
 
 
 @inline
@@ -209,25 +217,6 @@ def sample_mac(u, v, w, org, h, dim, pos, n, out):
         if o:
             outside += 1
     return outside
-
-
-@inline
-def _lerp3(a, i, j, k, fx, fy, fz):
-    """_trilinear's interpolation (the same operations in the same order) at a known stencil."""
-    c00 = a[k, j, i] + fx * (a[k, j, i + 1] - a[k, j, i])
-    c10 = a[k, j + 1, i] + fx * (a[k, j + 1, i + 1] - a[k, j + 1, i])
-    c01 = a[k + 1, j, i] + fx * (a[k + 1, j, i + 1] - a[k + 1, j, i])
-    c11 = a[k + 1, j + 1, i] + fx * (a[k + 1, j + 1, i + 1] - a[k + 1, j + 1, i])
-    c0 = c00 + fy * (c10 - c00)
-    c1 = c01 + fy * (c11 - c01)
-    return c0 + fz * (c1 - c0)
-
-
-@inline
-def _lerp2(a, i, j, fx, fy):
-    c00 = a[0, j, i] + fx * (a[0, j, i + 1] - a[0, j, i])
-    c10 = a[0, j + 1, i] + fx * (a[0, j + 1, i + 1] - a[0, j + 1, i])
-    return c00 + fy * (c10 - c00)
 
 
 @inline

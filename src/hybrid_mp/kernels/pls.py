@@ -7,7 +7,7 @@ org + (i, j, k) h. Markers are rows of `pos` (n, 3) (z = 0 in 2D) with `sign` (+
 own[4]:own[5] (x, y, z).
 
 The kernels allocate nothing and are compiled without numba's reference counting
-(`kernels.particles.kernel`, `_nrt=False`): with it numba leaves atomic incref/decref calls
+(`hybrid_mp.kernels.kernel`, `_nrt=False`): with it numba leaves atomic incref/decref calls
 around every array-taking helper inside the loops (a phi sample at the markers cost 28 ns per
 marker with them, 10 ns without; results are bit-identical).
 
@@ -17,8 +17,8 @@ marker seeded in a cell at a step is the same on any number of ranks.
 
 import numpy as np
 
-from hybrid_mp.kernels import jit, numba  # noqa: F401  (jit first: sets the per-rank cache)
-from hybrid_mp.kernels.particles import _trilinear, inline, kernel
+from hybrid_mp.kernels import inline, jit, kernel  # noqa: F401  (see there)
+from hybrid_mp.kernels.particles import _trilinear
 
 _GOLD = np.uint64(0x9E3779B97F4A7C15)
 _M1 = np.uint64(0xBF58476D1CE4E5B9)
@@ -138,18 +138,19 @@ def correct(phi, org, h, dim, own, pos, sign, radius, n, phip, phim):
 
 
 @kernel
-def merge(phi, phip, phim, own):
-    """phi = phip where |phip| <= |phim|, else phim, on owned cells; returns cells changed."""
+def merge(phi, phip, phim, cells):
+    """phi = phip where |phip| <= |phim|, else phim, at the flat indices `cells` of the
+    (contiguous) arrays; returns the cells changed."""
+    f, fp, fm = phi.reshape(-1), phip.reshape(-1), phim.reshape(-1)
     changed = 0
-    for k in range(own[4], own[5]):
-        for j in range(own[2], own[3]):
-            for i in range(own[0], own[1]):
-                a = phip[k, j, i]
-                b = phim[k, j, i]
-                v = a if abs(a) <= abs(b) else b
-                if v != phi[k, j, i]:
-                    changed += 1
-                    phi[k, j, i] = v
+    for q in range(cells.shape[0]):
+        c = cells[q]
+        a = fp[c]
+        b = fm[c]
+        v = a if abs(a) <= abs(b) else b
+        if v != f[c]:
+            changed += 1
+            f[c] = v
     return changed
 
 
