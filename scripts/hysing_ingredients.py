@@ -140,8 +140,15 @@ def run_one(name, cells, extra, scene):
     # both scenes' boxes are 2 long in y: grid.resolution (cells along y) is 2 / h
     sim, wall = v.run_case(scene, [f"grid.resolution={2 * cells}"] + sets + extra, outdir)
     if sim.state.grid.comm.rank == 0:
-        m = v._bubble_row(v.read_diagnostics(outdir))
+        d = v.read_diagnostics(outdir)
+        m = v._figures(d)
         m.update(wall=wall, steps=sim.state.step)
+        # the bubble's air volume relative to its start (the air-loss table), both measures
+        for suffix in ("", "_sharp"):
+            vol = d.get("bubble.volume" + suffix)
+            if vol is not None:
+                m["air" + suffix] = {f"{t:g}": float(np.interp(t, d["time"], vol) / vol[0] - 1)
+                                     for t in (0.9, 1.8, 3.0) if t <= d["time"][-1] + 1e-9}
         print("RESULT " + json.dumps(m))
 
 
@@ -162,8 +169,9 @@ def main():
     if a.one:
         return run_one(a.variants[0], a.cells, a.sets, a.scene)
     ref = REFERENCES[a.scene]
-    print("| variant | h | u_max | t(u_max) | y_c(3) | circ_min | t(circ_min) | steps | wall s |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| variant | h | measure | u_max | t(u_max) | y_c(3) | circ_min | t(circ_min) | "
+          "air at t = 0.9, 1.8, 3 | steps | wall s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name in a.variants or list(VARIANTS):
         cmd = [sys.executable, __file__, "--one", "--cells", str(a.cells), "--scene", a.scene,
                name]
@@ -177,14 +185,29 @@ def main():
         m = json.loads(line[0][7:])
 
         def f(key):
-            refv = ref.get(key)
+            if key not in m:
+                return ""
+            refv = ref.get(key.replace("_sharp", "").replace("_fit", ""))
             if refv is None:
                 return f"{m[key]:.4f}"
             return f"{m[key]:.4f} ({100 * (m[key] - refv) / refv:+.2f}%)"
 
         label = " ".join([name] + a.sets)
-        print(f"| {label} | 1/{a.cells} | {f('u_max')} | {f('t_u_max')} | {f('yc3')} | "
-              f"{f('circ_min')} | {f('t_circ_min')} | {m['steps']} | {m['wall']:.0f} |", flush=True)
+        wall = f"{m['wall']:.0f}"
+        for i, (sharp, fit, measure) in enumerate((("", "", "smeared, sampled"),
+                                                    ("", "_fit", "smeared, parabola"),
+                                                    ("_sharp", "", "sharp, sampled"),
+                                                    ("_sharp", "_fit", "sharp, parabola"))):
+            if "u_max" + fit + sharp not in m:
+                continue
+            air = ", ".join(f"{100 * x:+.2f}%" for x in m.get("air" + sharp, {}).values())
+            first = i == 0
+            print(f"| {label if first else ''} | {f'1/{a.cells}' if first else ''} | {measure} | "
+                  f"{f('u_max' + fit + sharp)} | {f('t_u_max' + fit + sharp)} | "
+                  f"{f('yc3' + sharp) if not fit else ''} | {f('circ_min' + fit + sharp)} | "
+                  f"{f('t_circ_min' + fit + sharp)} | {air if not fit else ''} | "
+                  f"{m['steps'] if first else ''} | {wall if first else ''} |",
+                  flush=True)
 
 
 if __name__ == "__main__":

@@ -269,3 +269,52 @@ def test_one_rank_equals_two_ranks(mpi_script, tmp_path):
             assert "False" in line.split("mixed blocks")[1].split("stats")[0], line
     # the no-interface case is clamped, not looped
     assert np.abs(a["2d_no_interface"]).max() <= 3 / 32 + 1e-15
+
+
+def _disc_in_flow(keep, flow, steps, radius_cells):
+    """An air disc (phi > 0 inside) advected by BFECC in a steady flow and reinitialised
+    every step with keep_interface=keep (None: never); its sharp area over the initial."""
+    from hybrid_mp.core.advection import Advector
+    from hybrid_mp.interface.phase import dual_air_fraction
+
+    g = Grid((1.0, 1.0), 64, periodic=(True, True))
+    h = g.h
+    phi = g.new_field("phi")
+    X, Y, _ = g.coordinates(g.cells)
+    phi.data[...] = radius_cells * h - np.hypot(X - 0.5, Y - 0.5)
+    phi.update_ghosts()
+    v = g.new_velocity()
+    if flow == "strain":  # u = a (x - 1/2), v = -a (y - 1/2): 2% strain a step
+        v.set_from(lambda d, X, Y, Z, t: 0.02 * ((X - 0.5) if d == 0 else -(Y - 0.5)), 0.0)
+    else:  # translation by (0.13, 0.37) cells a step
+        v.set_from(lambda d, X, Y, Z, t: (0.13, 0.37)[d] * h + 0.0 * X, 0.0)
+    adv, re = Advector(g, "bfecc", True), Reinitializer(g, band=8.0)
+
+    def area():
+        return dual_air_fraction(phi.data, g.cells.owned_offset, g.cells.own_shape, 2).sum()
+
+    a0 = area()
+    for _ in range(steps):
+        adv.advect_scalar(phi, v, 1.0)
+        if keep is not None:
+            re.reinitialize(phi, keep_interface=keep)
+    return area() / a0
+
+
+def test_rescaled_interface_cells_keep_a_strained_disc():
+    """A disc of radius 10 h in a steady strain, 25 steps: held interface cells keep the
+    slope the strain gives them, and the disc grows (measured +0.99%; never reinitialised:
+    -0.02%); rescaling them to within 2% of slope 1 takes most of that away (+0.39%). On a
+    disc of radius 5 h merely translated, rescaling adds nothing to what holding does
+    (+0.71% both after 130 steps): the tolerance keeps it idempotent on a curved distance."""
+    held = _disc_in_flow(True, "strain", 25, 10) - 1
+    rescaled = _disc_in_flow("rescale", "strain", 25, 10) - 1
+    never = _disc_in_flow(None, "strain", 25, 10) - 1
+    print(f"\nstrained disc: held {held:+.3%}, rescaled {rescaled:+.3%}, never {never:+.3%}")
+    assert held > 0.005  # the drift is real
+    assert abs(rescaled) < 0.5 * held
+    assert abs(never) < 1e-3
+    t_held = _disc_in_flow(True, "translate", 130, 5) - 1
+    t_rescaled = _disc_in_flow("rescale", "translate", 130, 5) - 1
+    print(f"translated disc, radius 5 h: held {t_held:+.3%}, rescaled {t_rescaled:+.3%}")
+    assert abs(t_rescaled - t_held) < 1e-3

@@ -9,7 +9,7 @@ import math
 import numpy as np
 from mpi4py import MPI
 
-from hybrid_mp.interface.phase import HALF_WIDTH, heaviside_water
+from hybrid_mp.interface.phase import HALF_WIDTH, dual_air_fraction, heaviside_water
 
 
 class BubbleMetrics:
@@ -20,6 +20,13 @@ class BubbleMetrics:
     circularity: the perimeter of the circle of equal area over the bubble's perimeter. In 2D
     the perimeter is the length of the zero contour by marching squares over the cell centres;
     in 3D (sphericity, with surface areas) it is the integral of delta(phi) |grad phi|.
+
+    The same figures over the sharp bubble (suffix `_sharp`, the benchmarks' definition:
+    integrals over the region phi > 0): the air fraction of each dual cell from phi
+    interpolated linearly on simplices (`phase.dual_air_fraction`, second order in h), the
+    vertical velocity at the dual cell's centre (the mean of the 2^(dim-1) y-faces there).
+    The smeared indicator is 3 cells wide: at 8 cells a radius it weights the slower water
+    around the bubble into the mean and moved the 3D bubble's u_max by 3% (docs/validation.md).
     """
 
     name = "bubble"
@@ -39,19 +46,41 @@ class BubbleMetrics:
             surf = contour_length(phi.data, g.cells.owned_offset, g.cells.own_shape, h) / h**2
         else:
             surf = (delta * _gradient_norm(phi.data, h)[own]).sum()
-        local = np.array([air.sum(), (air * Y).sum(), (air * v).sum(), surf])
+        frac = dual_air_fraction(phi.data, g.cells.owned_offset, g.cells.own_shape, g.dim)
+        v_dual = _dual_vertical_velocity(state.velocity, g)
+        local = np.array([air.sum(), (air * Y).sum(), (air * v).sum(), surf, frac.sum(),
+                          (frac * (Y + 0.5 * h)).sum(), (frac * v_dual).sum()])
         total = np.empty_like(local)
         g.comm.Allreduce(local, total, op=MPI.SUM)
-        vol, ysum, vsum, surf = total * g.cell_volume
-        if vol <= 0:
-            return {"volume": 0.0, "centroid_y": math.nan, "rise_velocity": math.nan,
-                    "circularity": math.nan}
-        if g.dim == 2:
-            round_ = 2.0 * math.sqrt(math.pi * vol)
-        else:
-            round_ = math.pi ** (1 / 3) * (6 * vol) ** (2 / 3)
-        return {"volume": vol, "centroid_y": ysum / vol, "rise_velocity": vsum / vol,
-                "circularity": round_ / surf if surf > 0 else math.nan}
+        vol, ysum, vsum, surf, vol_s, ysum_s, vsum_s = total * g.cell_volume
+        out = {}
+        for suffix, (V, ys, vs) in (("", (vol, ysum, vsum)), ("_sharp", (vol_s, ysum_s, vsum_s))):
+            if V <= 0:
+                fig = {"volume": 0.0, "centroid_y": math.nan, "rise_velocity": math.nan,
+                       "circularity": math.nan}
+            else:
+                if g.dim == 2:
+                    round_ = 2.0 * math.sqrt(math.pi * V)
+                else:
+                    round_ = math.pi ** (1 / 3) * (6 * V) ** (2 / 3)
+                fig = {"volume": V, "centroid_y": ys / V, "rise_velocity": vs / V,
+                       "circularity": round_ / surf if surf > 0 else math.nan}
+            out.update({k + suffix: x for k, x in fig.items()})
+        return out
+
+
+def _dual_vertical_velocity(velocity, g):
+    """The vertical velocity at the centres of the owned dual cells (`dual_air_fraction`'s
+    boxes, lower corner an owned cell centre): the mean of the 2^(dim-1) y-faces around the
+    box's centre (the faces between its lower and upper row of cells)."""
+    vf = velocity[1]
+    ox, oy, oz = vf.layout.owned_offset
+    nx, ny, nz = g.cells.own_shape
+    out = 0.0
+    for dz in range(g.dim - 1):
+        for dx in range(2):
+            out = out + vf.data[oz + dz:oz + dz + nz, oy + 1:oy + 1 + ny, ox + dx:ox + dx + nx]
+    return out / 2 ** (g.dim - 1)
 
 
 def contour_length(a, offset, own, h):

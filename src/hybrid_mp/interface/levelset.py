@@ -107,7 +107,7 @@ class LevelSet(Stage):
         active = None
         if self.band_mask is not None and self.MASKED:
             active = (self.band_mask.tile, self.band_mask.blocks[0])
-        self.reinit.reinitialize(phi, keep_interface=True, active=active)
+        self.reinit.reinitialize(phi, keep_interface=self.keep_interface, active=active)
 
     def setup(self, state, restart=False):
         self._make_interface(state)
@@ -115,7 +115,10 @@ class LevelSet(Stage):
         self.advector = Advector(grid, self.config["advection"]["scheme"],
                                  self.config["advection"]["limiter"])
         self.reinit = Reinitializer(grid, band=self.band,
-                                    order=self.config["levelset"]["reinit_order"])
+                                    order=self.config["levelset"]["reinit_order"],
+                                    constraint=self.config["levelset"]["reinit_constraint"])
+        # interface cells: held, or their slope brought back to within 2% of 1 (reinit.py)
+        self.keep_interface = self.config["levelset"]["reinit_interface"] == "hold" or "rescale"
         if not restart:
             phi = self.interface.phi_leaf
             X, Y, Z = grid.coordinates(grid.cells)

@@ -68,3 +68,58 @@ def face_coefficients(grid, phi, rho_water, rho_air, method="ghost-fluid"):
             beta = 0.5 * (bl + br)
         out.append(np.ascontiguousarray(beta))
     return out
+
+
+# Kuhn's triangulation of the unit square and cube: simplices along the main diagonal, their
+# corners as (x, y, z) offsets (each simplex 1/2 resp. 1/6 of the box)
+_KUHN = {
+    2: (((0, 0, 0), (1, 0, 0), (1, 1, 0)), ((0, 0, 0), (0, 1, 0), (1, 1, 0))),
+    3: tuple(((0, 0, 0),
+              tuple(int(a == p[0]) for a in range(3)),
+              tuple(int(a in p[:2]) for a in range(3)),
+              (1, 1, 1))
+             for p in ((0, 1, 2), (0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1, 0))),
+}
+
+
+def _simplex_positive(s, dim):
+    """Fraction of a simplex where the linear function with vertex values s (sorted along
+    the last axis, dim + 1 of them) is > 0; exact, and free of cancellation (the middle case
+    of a tetrahedron in the closed form of its divided differences, every term >= 0)."""
+    k = (s > 0).sum(axis=-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        if dim == 2:
+            s0, s1, s2 = s[..., 0], s[..., 1], s[..., 2]
+            one = s2 * s2 / ((s2 - s0) * (s2 - s1))
+            two = 1.0 - s0 * s0 / ((s1 - s0) * (s2 - s0))
+            f = np.where(k == 1, one, np.where(k == 2, two, 0.0))
+        else:
+            s0, s1, s2, s3 = s[..., 0], s[..., 1], s[..., 2], s[..., 3]
+            one = s3 ** 3 / ((s3 - s0) * (s3 - s1) * (s3 - s2))
+            three = 1.0 - (-s0) ** 3 / ((s1 - s0) * (s2 - s0) * (s3 - s0))
+            a, b, c, d = -s0, -s1, s2, s3
+            two = (c * c * d * d + (a + b) * c * d * (c + d) + a * b * (c * c + c * d + d * d)) \
+                / ((c + a) * (c + b) * (d + a) * (d + b))
+            f = np.where(k == 1, one, np.where(k == 2, two, np.where(k == 3, three, 0.0)))
+    return np.where(k == dim + 1, 1.0, f)
+
+
+def dual_air_fraction(a, offset, own, dim):
+    """Air fraction (phi > 0) of the dual cells whose lower corner is an owned cell centre
+    (each dual cell is the box between 2^dim cell centres, counted by the rank owning its
+    lower corner; the upper ones are ghosts): phi interpolated linearly on Kuhn's simplices
+    of the box, each simplex's fraction exact. Second order in h for a smooth interface
+    (the interface of the piecewise-linear interpolant is O(h^2) from phi's). `a`: ghosted
+    (z, y, x) array (ghost width >= 1); returns an owned-shape (z, y, x) array."""
+    ox, oy, oz = offset
+    nx, ny, nz = own
+
+    def corner(c):
+        dx, dy, dz = c
+        return a[oz + dz:oz + dz + nz, oy + dy:oy + dy + ny, ox + dx:ox + dx + nx]
+
+    total = 0.0
+    for simplex in _KUHN[dim]:
+        s = np.sort(np.stack([corner(c) for c in simplex], axis=-1), axis=-1)
+        total = total + _simplex_positive(s, dim)
+    return total / len(_KUHN[dim])

@@ -17,6 +17,21 @@ Method
   g_a = max(|phi - phi_-|, |phi_+ - phi|) / h, so the estimate never exceeds the linear
   crossing distance along any axis (it is <= h) and stays sane at walls. It uses the input's
   face neighbours only, after a ghost refresh, so it is identical on any partition.
+- Held interface cells keep the slope the advection gave them, and their neighbours are
+  reset to slope 1 from them: where the flow strains the interface (a rising bubble's sides
+  and poles) the held slope drifts from 1 step after step while the cells stay interface
+  cells, and when the interface moves on into a reset neighbour, the crossing is
+  interpolated between two slopes: the interface moves at the wrong speed. On Hysing's
+  bubble (h = 1/40) that lost 2.5% of the air by t = 0.9; a disc in a steady strain gained
+  1% in 25 steps (docs/validation.md, "The bubble's air"). `keep_interface="rescale"`
+  (levelset.reinit_interface) divides an interface cell by its fourth-order central
+  |grad phi| where that is off 1 by more than SLOPE_TOLERANCE (to the band's edge), holds it
+  otherwise: the slope stays within 2% of 1, and the tolerance keeps the map idempotent on
+  a curved distance (a reinitialised disc of radius 5 h has central slopes off 1 by more
+  than that with second-order differences: rescaling them every step grew the disc by
+  4.8% in 130 steps of translation, 1.8% with the 2% tolerance; fourth-order differences
+  with it: +0.71%, as held). Both cells of a crossing are
+  divided by nearly the same factor, so the crossing between them hardly moves.
 - Every other cell starts at sign * inf (sign * band * h with a band) and is min-updated by the
   Godunov upwind discretisation of |grad phi| = 1, in 2^d Gauss-Seidel sweep orders.
 - Second order (order=2, the default; levelset.reinit_order): the first-order fixed point is
@@ -40,7 +55,19 @@ Method
 - With a band, the result is min(band * h, distance) in magnitude: cells beyond the band stay
   clamped at +-band * h.
 
-Signs never change, so the set of water cells (phi <= 0) is exactly preserved.
+Signs never change, so the set of water cells (phi <= 0) is exactly preserved (except with
+the local volume constraint, below).
+
+Local volume constraint (constraint="local", levelset.reinit_constraint; after Sussman and
+Fatemi 1999): the interface cells are held, but their neighbours' new distances enter the
+next advection's interpolation of the interface; on a bubble (air inside, R = 10 h) that
+loses air step after step (docs/validation.md, "The bubble's air"). With the constraint the
+result is corrected by phi += lambda H'(phi0) |grad phi0| (phi0 the input, H' the smeared
+delta of half-width 1.5 cells), lambda per cell chosen so that the integral of H'(phi0)
+(phi - phi0) over the cell's 3^d neighbourhood (Simpson weights) vanishes: each
+neighbourhood keeps the smeared volume the input had, to first order. Where the sweeps
+changed nothing lambda is 0, so the map stays idempotent. The correction reaches the cells
+within 1.5 cells of the interface only, interface cells included (a sign may change there).
 """
 
 import numpy as np
@@ -48,6 +75,12 @@ import numpy as np
 from hybrid_mp.core.profiling import log_event
 from hybrid_mp.errors import SolverError, UsageError
 from hybrid_mp.kernels import NO_MASK, sweeping
+
+
+def _mpi_max():
+    from mpi4py import MPI
+
+    return MPI.MAX
 
 
 class Reinitializer:
@@ -58,7 +91,8 @@ class Reinitializer:
     by more than tol * h in one round of sweeps. order: 1 (first-order Godunov fast sweeping)
     or 2 (then second-order sweeps near the interface; needs ghost width >= 2). max_iterations
     bounds the rounds (sweeps plus
-    exchange); running out raises SolverError on every rank.
+    exchange); running out raises SolverError on every rank. constraint: "none" or "local"
+    (the local volume constraint of the module docstring).
 
     stats after a call: "iterations" (rounds), "sweeps" (2^d per round), "exchanges" (ghost
     refreshes, including the one on entry and the one after the initial values),
@@ -71,7 +105,13 @@ class Reinitializer:
     # (the second-order sweeps converge slowly far from the interface, where nothing needs them).
     SECOND_ORDER_BAND = 8
 
-    def __init__(self, grid, band=None, tol=1e-12, max_iterations=None, order=2):
+    CONSTRAINTS = ("none", "local")
+    # keep_interface="rescale": interface cells whose central |grad phi| is within this of 1
+    # are held (module docstring)
+    SLOPE_TOLERANCE = 0.02
+
+    def __init__(self, grid, band=None, tol=1e-12, max_iterations=None, order=2,
+                 constraint="none"):
         if band is not None and not band > 0:
             raise UsageError(f"reinitialisation band = {band!r}; allowed: a number > 0 or none")
         if not tol >= 0:
@@ -92,6 +132,12 @@ class Reinitializer:
         if order == 2 and grid.ghost < 2:
             raise UsageError("second-order reinitialisation needs a grid ghost width >= 2")
         self.order = int(order)
+        if constraint not in self.CONSTRAINTS:
+            raise UsageError(f"reinitialisation constraint = {constraint!r}; allowed: "
+                             f"{', '.join(self.CONSTRAINTS)}")
+        if constraint == "local" and grid.ghost < 2:
+            raise UsageError("the local volume constraint needs a grid ghost width >= 2")
+        self.constraint = constraint
 
         self.stats = {"sweeps": 0, "exchanges": 0, "max_shift": 0.0, "iterations": 0,
                       "interface_cells": 0}
@@ -153,6 +199,23 @@ class Reinitializer:
         self.stats["exchanges"] += it
         self.stats["iterations2"] = it
 
+    def _keep_local_volume(self, phi0, phi, mask, fa):
+        """The local volume constraint (module docstring) on the owned cells; ghosts
+        refreshed. phi0: the input (ghosts valid in active blocks)."""
+        from hybrid_mp.interface.phase import HALF_WIDTH
+
+        g = self.grid
+        ox, oy, oz, nx, ny, nz = self._dims(phi.layout)
+        num, den, f = (self._buffer(k, phi.data.shape, phi.data.dtype)
+                       for k in ("vol_num", "vol_den", "vol_f"))
+        sweeping.volume_terms(phi0, phi.data, num, den, f, ox, oy, oz, nx, ny, nz, g.dim, g.h,
+                              HALF_WIDTH * g.h, mask, fa)
+        moved = sweeping.volume_correct(phi.data, num, den, f, ox, oy, oz, nx, ny, nz, g.dim,
+                                        mask, fa)
+        phi.update_ghosts()
+        self.stats["exchanges"] += 1
+        self.stats["volume_correction"] = g.comm.allreduce(float(moved), op=_mpi_max())
+
     def _buffer(self, name, shape, dtype):
         """A reused scratch array (uninitialised; the kernels write what they read)."""
         if not hasattr(self, "_buffers"):
@@ -170,7 +233,8 @@ class Reinitializer:
     def reinitialize(self, phi, keep_interface=False, active=None):
         """Turn the owned values of `phi` into a signed distance, in place; refresh its ghosts.
 
-        keep_interface: hold interface cells at their value rather than rescale them.
+        keep_interface: True: hold interface cells at their value rather than rescale them;
+        "rescale": bring their slope back to within SLOPE_TOLERANCE of 1 (module docstring).
         active (optional, the refinement mask): (fa, mask), mask a uint8 array indexed by
         [kk // fa, jj // fa, ii // fa] of phi's ghosted indices (`kernels.sweeping`): only
         cells of active blocks are initialised and swept, the others keep their values and
@@ -181,6 +245,8 @@ class Reinitializer:
 
     def _reinitialize(self, phi, keep_interface, active):
         g = self.grid
+        if keep_interface == "rescale" and g.ghost < 2:
+            raise UsageError("rescaling the interface cells needs a grid ghost width >= 2")
         lay = phi.layout
         if lay.array_shape != g.cells.array_shape or lay.stagger != g.cells.stagger:
             raise UsageError(f"field {phi.name!r} is not on the grid's cell layout")
@@ -206,8 +272,9 @@ class Reinitializer:
         out = self._buffer("out", lay.own_shape[::-1], phi.data.dtype)
         fixed = self._buffer("fixed", lay.own_shape[::-1], np.uint8)
         n_iface, n_bad = sweeping.interface_init(
-            phi.data, out, fixed, ox, oy, oz, nx, ny, nz, dim, h, self.cap, bool(keep_interface),
-            mask, fa
+            phi.data, out, fixed, ox, oy, oz, nx, ny, nz, dim, h, self.cap,
+            2 if keep_interface == "rescale" else int(bool(keep_interface)),
+            mask, fa, self.SLOPE_TOLERANCE
         )
         counts = comm.allreduce(np.array([n_iface, n_bad], dtype=np.int64), op=MPI.SUM)
         n_iface, n_bad = int(counts[0]), int(counts[1])
@@ -251,6 +318,8 @@ class Reinitializer:
                 phi.update_ghosts()
                 self.stats["exchanges"] += 1
                 self._sweeps(phi, fixed, mask, fa, rows, "iterations_far")
+        if self.constraint == "local":
+            self._keep_local_volume(phi0, phi, mask, fa)
         shift = sweeping.crossing_shift(phi0, phi.data, ox, oy, oz, nx, ny, nz, dim, mask, fa)
         self.stats["max_shift"] = comm.allreduce(float(shift), op=MPI.MAX) * h
         return phi

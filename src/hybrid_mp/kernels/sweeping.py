@@ -37,8 +37,18 @@ def _on(active, fa, kk, jj, ii):
 
 
 @jit
+def _axis_pair(phi, kk, jj, ii, axis, d):
+    """phi d cells below and above (kk, jj, ii) along axis (0: x, 1: y, 2: z)."""
+    if axis == 0:
+        return phi[kk, jj, ii - d], phi[kk, jj, ii + d]
+    if axis == 1:
+        return phi[kk, jj - d, ii], phi[kk, jj + d, ii]
+    return phi[kk - d, jj, ii], phi[kk + d, jj, ii]
+
+
+@jit
 def interface_init(phi, out, fixed, ox, oy, oz, nx, ny, nz, dim, h, cap, keep,
-                   active, fa):
+                   active, fa, tau=0.0):
     """Initial values of the owned cells; returns (interface cells, non-finite inputs).
 
     `phi` must have valid ghosts. A cell with a sign change to a face neighbour is an interface
@@ -46,10 +56,15 @@ def interface_init(phi, out, fixed, ox, oy, oz, nx, ny, nz, dim, h, cap, keep,
     one-sided difference), fixed = 1. Because the difference towards a crossing neighbour is
     part of g, |out| never exceeds the linear crossing distance along any axis (<= h), and the
     larger one-sided difference stays valid at walls, where the mirrored ghost makes the
-    backward difference zero. With `keep`, interface cells keep their value instead while
+    backward difference zero. With keep = 1, interface cells keep their value instead while
     their |g| is in [KEEP_LO, KEEP_HI]: that map is idempotent, so reinitialising every step
     never moves the interface; a cell whose level set has gone flat or steep (a collapsing
-    sheet) is rescaled. Other cells get sign * cap (cap = inf without a band), fixed = 0.
+    sheet) is rescaled. keep = 2: an interface cell is divided by its fourth-order central
+    |grad phi| (c) where c is off 1 by more than tau, to c's nearest end of [1 - tau, 1 + tau]
+    (so its slope comes back to within tau of 1), and held where c is within tau; where c
+    leaves [KEEP_LO, KEEP_HI] (a sheet thinner than the stencil) keep = 1's rule applies.
+    keep = 0: every interface cell is divided by |g|. Other cells get sign * cap (cap = inf
+    without a band), fixed = 0.
     """
     n_iface = 0
     n_bad = 0
@@ -74,24 +89,32 @@ def interface_init(phi, out, fixed, ox, oy, oz, nx, ny, nz, dim, h, cap, keep,
                             water = p <= 0.0
                             cross = False
                             g2 = 0.0
+                            c2 = 0.0
                             for axis in range(dim):
-                                if axis == 0:
-                                    pm = phi[kk, jj, ii - 1]
-                                    pp = phi[kk, jj, ii + 1]
-                                elif axis == 1:
-                                    pm = phi[kk, jj - 1, ii]
-                                    pp = phi[kk, jj + 1, ii]
-                                else:
-                                    pm = phi[kk - 1, jj, ii]
-                                    pp = phi[kk + 1, jj, ii]
+                                pm, pp = _axis_pair(phi, kk, jj, ii, axis, 1)
                                 if ((pm <= 0.0) != water) or ((pp <= 0.0) != water):
                                     cross = True
                                 g = max(abs(p - pm), abs(pp - p)) / h
                                 g2 += g * g
+                                if keep == 2:
+                                    pm2, pp2 = _axis_pair(phi, kk, jj, ii, axis, 2)
+                                    c = (8.0 * (pp - pm) - (pp2 - pm2)) / (12.0 * h)
+                                    c2 += c * c
                             if cross:
                                 # g2 > 0: the crossing neighbour differs from p (one is <= 0, one > 0)
                                 gn = np.sqrt(g2)
-                                hold = keep and KEEP_LO <= gn <= KEEP_HI
+                                if keep == 2:  # slope held within 1 +- tau (central |grad phi|)
+                                    cn = np.sqrt(c2)
+                                    hold = False
+                                    if KEEP_LO <= cn <= KEEP_HI:
+                                        if abs(cn - 1.0) <= tau:
+                                            hold = True
+                                        else:
+                                            gn = cn / min(max(cn, 1.0 - tau), 1.0 + tau)
+                                    elif KEEP_LO <= gn <= KEEP_HI:
+                                        hold = True
+                                else:
+                                    hold = keep == 1 and KEEP_LO <= gn <= KEEP_HI
                                 d = min(abs(p) if hold else abs(p) / gn, cap)
                                 if not water and d <= 0.0:
                                     d = TINY  # an underflow must not turn air (phi > 0) into water
@@ -382,3 +405,87 @@ def copy_active(src, dst, ox, oy, oz, nx, ny, nz, active, fa):
                             else:
                                 dst[kk, jj, ii] = src[k, j, i]
 
+
+
+@jit
+def _dheaviside(p, eps):
+    """The smeared delta H'(p) of half-width eps (interface.phase's Heaviside)."""
+    if abs(p) >= eps:
+        return 0.0
+    return (1.0 + np.cos(np.pi * p / eps)) / (2.0 * eps)
+
+
+# Neighbourhood weights of the local constraint, per axis offset -1, 0, +1 (tensor product):
+# Simpson's (1, 4, 1) / 6, a cell's integral over its neighbourhood's samples
+_W = (1.0 / 6.0, 4.0 / 6.0, 1.0 / 6.0)
+
+
+@jit
+def volume_terms(phi0, phi, num, den, f, ox, oy, oz, nx, ny, nz, dim, h, eps, active, fa):
+    """The local constraint's terms in the owned cells and one layer around them (ghosts of
+    `phi0`, `phi` valid two layers out): num = H'(phi0) (phi - phi0), f = H'(phi0) |grad phi0|
+    (central differences), den = H'(phi0) f. Outside active blocks phi0 is not read (the
+    reinitialisation left phi as it was there: phi stands for it). num, den, f: ghosted
+    arrays, written on that region only."""
+    lo = 1 if dim == 3 else 0
+    for kk in range(oz - lo, oz + nz + lo):
+        for jj in range(oy - 1, oy + ny + 1):
+            for ii in range(ox - 1, ox + nx + 1):
+                p0 = phi0[kk, jj, ii] if _on(active, fa, kk, jj, ii) else phi[kk, jj, ii]
+                hp = _dheaviside(p0, eps)
+                if hp == 0.0:
+                    num[kk, jj, ii] = 0.0
+                    den[kk, jj, ii] = 0.0
+                    f[kk, jj, ii] = 0.0
+                    continue
+                g2 = 0.0
+                for axis in range(dim):
+                    if axis == 0:
+                        k1, j1, i1, k2, j2, i2 = kk, jj, ii - 1, kk, jj, ii + 1
+                    elif axis == 1:
+                        k1, j1, i1, k2, j2, i2 = kk, jj - 1, ii, kk, jj + 1, ii
+                    else:
+                        k1, j1, i1, k2, j2, i2 = kk - 1, jj, ii, kk + 1, jj, ii
+                    a = phi0[k1, j1, i1] if _on(active, fa, k1, j1, i1) else phi[k1, j1, i1]
+                    b = phi0[k2, j2, i2] if _on(active, fa, k2, j2, i2) else phi[k2, j2, i2]
+                    g = (b - a) / (2.0 * h)
+                    g2 += g * g
+                fv = hp * np.sqrt(g2)
+                f[kk, jj, ii] = fv
+                num[kk, jj, ii] = hp * (phi[kk, jj, ii] - p0)
+                den[kk, jj, ii] = hp * fv
+
+
+@jit
+def volume_correct(phi, num, den, f, ox, oy, oz, nx, ny, nz, dim, active, fa):
+    """phi += lambda f in the owned cells of active blocks, lambda = - sum w num / sum w den
+    over the cell's 3^dim neighbourhood (weights _W per axis): the smeared volume of the
+    neighbourhood, the integral of H'(phi0) (phi - phi0), returns to the input's to first
+    order (Sussman and Fatemi 1999's local constraint). Returns the largest |lambda f|."""
+    biggest = 0.0
+    r = 1 if dim == 3 else 0
+    for k in range(nz):
+        kk = k + oz
+        for j in range(ny):
+            jj = j + oy
+            for i in range(nx):
+                ii = i + ox
+                fv = f[kk, jj, ii]
+                if fv == 0.0 or not _on(active, fa, kk, jj, ii):
+                    continue
+                sn = 0.0
+                sd = 0.0
+                for dk in range(-r, r + 1):
+                    wk = _W[dk + 1] if dim == 3 else 1.0
+                    for dj in range(-1, 2):
+                        wj = wk * _W[dj + 1]
+                        for di in range(-1, 2):
+                            w = wj * _W[di + 1]
+                            sn += w * num[kk + dk, jj + dj, ii + di]
+                            sd += w * den[kk + dk, jj + dj, ii + di]
+                if sd > 0.0:
+                    c = -sn / sd * fv
+                    phi[kk, jj, ii] += c
+                    if abs(c) > biggest:
+                        biggest = abs(c)
+    return biggest

@@ -111,18 +111,80 @@ HYSING = {1: {"u_max": 0.2417, "t_u_max": 0.921, "yc3": 1.0813, "circ_min": 0.90
 HYSING_CASE2 = ["fluid.rho_air=1.0", "fluid.mu_air=0.1", "fluid.sigma=1.96"]
 
 
-def _bubble_row(d):
+# Half-widths (time) of the windows the extrema's parabolas are fitted over: the maximum rise
+# velocity and the minimum circularity are flat, and their sampled times are noise
+FIT_WINDOW = {"u_max": 0.1, "circ_min": 0.4}
+
+
+def parabola_extremum(t, y, i, half_width, rounds=4):
+    """(time, value) of the vertex of the least-squares parabola through the samples within
+    half_width of t[i] (the discrete extremum), re-centred on the vertex and refitted until it
+    stays (at most `rounds` fits); the sample itself when the window holds fewer than 5
+    samples or the parabola opens the wrong way (no extremum of that kind there). The vertex
+    is kept within the window of the last fit."""
     import numpy as np
 
-    t, v, yc, circ = d["time"], d["bubble.rise_velocity"], d["bubble.centroid_y"], d["bubble.circularity"]
+    t, y = np.asarray(t, float), np.asarray(y, float)
+    centre, best = t[i], (t[i], y[i])
+    kind = np.sign(y[i] - np.nanmedian(y))  # +1 a maximum, -1 a minimum
+    for _ in range(rounds):
+        sel = (np.abs(t - centre) <= half_width) & np.isfinite(y)
+        if sel.sum() < 5:
+            break
+        c2, c1, c0 = np.polyfit(t[sel] - centre, y[sel], 2)
+        if not c2 * kind < 0:
+            break
+        dt = float(np.clip(-c1 / (2 * c2), -half_width, half_width))
+        best = (centre + dt, c0 + c1 * dt + c2 * dt * dt)
+        if abs(dt) < 1e-3 * half_width:
+            break
+        centre += dt
+    return float(best[0]), float(best[1])
+
+
+def _bubble_row(d, suffix=""):
+    """Hysing's figures from a run's diagnostics: the sampled extrema and (suffix _fit) the
+    vertices of parabolas through the samples around them (FIT_WINDOW). suffix "_sharp": the
+    probe's figures over the sharp bubble (diagnostics bubble.*_sharp) instead of the smeared."""
+    import numpy as np
+
+    t = d["time"]
+    v, yc, circ = (d[f"bubble.{k}{suffix}"] for k in ("rise_velocity", "centroid_y", "circularity"))
     iu, ic = int(np.nanargmax(v)), int(np.nanargmin(circ))
+    tu, u = parabola_extremum(t, v, iu, FIT_WINDOW["u_max"])
+    tc, c = parabola_extremum(t, circ, ic, FIT_WINDOW["circ_min"])
     return {"u_max": v[iu], "t_u_max": t[iu], "yc3": float(np.interp(3.0, t, yc)),
-            "circ_min": circ[ic], "t_circ_min": t[ic]}
+            "circ_min": circ[ic], "t_circ_min": t[ic], "u_max_fit": u, "t_u_max_fit": tu,
+            "circ_min_fit": c, "t_circ_min_fit": tc}
 
 
-HYSING_FIGURES = (("u_max", "max rise velocity"), ("t_u_max", "its time"),
+def _figures(d):
+    """_bubble_row of the smeared and (keys + "_sharp", when the diagnostics have them) the
+    sharp measure, in one dict."""
+    m = _bubble_row(d)
+    if "bubble.rise_velocity_sharp" in d:
+        m.update({k + "_sharp": x for k, x in _bubble_row(d, "_sharp").items()})
+    return m
+
+
+def _ref(ref, key):
+    """The reference value of a figure (a fitted or sharp one compares with the plain one's)."""
+    return ref.get(key.replace("_sharp", "").replace("_fit", ""))
+
+
+def _figure_keys(ref, m):
+    """(key, label) of every figure of HYSING_FIGURES with a reference in `ref`, smeared and
+    sharp (when `m` has them)."""
+    keys = [(k, lab) for k, lab in HYSING_FIGURES if _ref(ref, k) is not None]
+    return keys + [(k + "_sharp", lab + " (sharp)") for k, lab in keys if k + "_sharp" in m]
+
+
+HYSING_FIGURES = (("u_max", "max rise velocity"), ("u_max_fit", "max rise velocity, parabola"),
+                  ("t_u_max", "its time"), ("t_u_max_fit", "its time, parabola"),
                   ("yc3", "centroid y_c(3)"), ("circ_min", "min circularity"),
-                  ("t_circ_min", "min circularity time"))
+                  ("circ_min_fit", "min circularity, parabola"),
+                  ("t_circ_min", "min circularity time"),
+                  ("t_circ_min_fit", "min circularity time, parabola"))
 
 
 def _hysing_run(case, cells):
@@ -134,7 +196,7 @@ def _hysing_run(case, cells):
     if sim.state.grid.comm.rank != 0:
         return None
     d = read_diagnostics(outdir)
-    return _bubble_row(d), d, wall, sim.state.step
+    return _figures(d), d, wall, sim.state.step
 
 
 def hysing(quick=False, plot=None):
@@ -148,9 +210,10 @@ def hysing(quick=False, plot=None):
         m, d, wall, steps = out
         curves[f"case {case}, h = 1/{cells}"] = d
         ref = HYSING[case]
-        for i, (key, label) in enumerate(k for k in HYSING_FIGURES if k[0] in ref):
-            rows.append((case, f"1/{cells}", label, f"{m[key]:.4f}", ref[key],
-                         _pct(m[key], ref[key]), f"{wall:.0f}, {steps} steps" if i == 0 else ""))
+        for i, (key, label) in enumerate(_figure_keys(ref, m)):
+            rows.append((case, f"1/{cells}", label, f"{m[key]:.4f}", _ref(ref, key),
+                         _pct(m[key], _ref(ref, key)),
+                         f"{wall:.0f}, {steps} steps" if i == 0 else ""))
     if rows:
         _table(rows, ["case", "h", "figure", "hybrid_mp", "reference", "difference", "wall s"])
         if plot:
@@ -171,12 +234,14 @@ def hysing_convergence(quick=False, plot=None):
         results[cells] = m
         curves[f"case 1, h = 1/{cells}"] = d
         print(f"h = 1/{cells}: {steps} steps, {wall:.0f} s; " + ", ".join(
-            f"{key} {m[key]:.4f} ({_pct(m[key], ref[key])})" for key, _ in HYSING_FIGURES),
-            flush=True)
+            f"{key} {m[key]:.4f} ({_pct(m[key], _ref(ref, key))})"
+            for key, _ in _figure_keys(ref, m)), flush=True)
     if results:
-        _table([(label, ref[key]) + tuple(f"{results[c][key]:.4f} ({_pct(results[c][key], ref[key])})"
-                                          for c in cells_list)
-                for key, label in HYSING_FIGURES],
+        keys = _figure_keys(ref, next(iter(results.values())))
+        _table([(label, _ref(ref, key)) + tuple(
+                    f"{results[c][key]:.4f} ({_pct(results[c][key], _ref(ref, key))})"
+                    if c in results else "" for c in cells_list)
+                for key, label in keys],
                ["figure", "reference"] + [f"h = 1/{c}" for c in cells_list])
         if plot:
             plots.hysing(curves, {1: ref}, os.path.join(plot, "hysing_convergence.png"))
@@ -225,14 +290,22 @@ def bubble_3d(quick=False, plot=None):
     outdir = os.path.join("output", "validation", "rising-bubble-3d")
     sim, wall = run_case("rising-bubble-3d", sets, outdir)
     if sim.state.grid.comm.rank == 0:
-        m = _bubble_row(read_diagnostics(outdir))
+        m = _figures(read_diagnostics(outdir))
         h = 1.0 / (sim.state.grid.n[1] / 2)
         ref = ADELSBERGER["u_max"]
-        _table([("rising-bubble-3d", f"1/{round(1 / h)}", f"{m['u_max']:.4f}", ref,
-                 _pct(m["u_max"], ref), f"{m['t_u_max']:.3f} (ref. about 0.88)",
-                 f"{wall:.0f}")],
-               ["scene", "h", "max rise velocity", "reference", "difference", "its time",
-                "wall s"])
+        rows = []
+        for suffix, measure in (("_sharp", "sharp bubble (the benchmark's)"),
+                                ("", "smeared indicator (3 cells)")):
+            if "u_max" + suffix not in m:
+                continue
+            for fit in ("", "_fit"):
+                u, t = m["u_max" + fit + suffix], m["t_u_max" + fit + suffix]
+                rows.append(("rising-bubble-3d", f"1/{round(1 / h)}",
+                             measure + (", parabola" if fit else ""), f"{u:.4f}", ref,
+                             _pct(u, ref), f"{t:.3f} (ref. about 0.88)",
+                             f"{wall:.0f}" if not rows else ""))
+        _table(rows, ["scene", "h", "measure", "max rise velocity", "reference", "difference",
+                      "its time", "wall s"])
 
 
 # A water droplet at rest in air, no gravity: Laplace's law p_in - p_out = sigma / R (2D).

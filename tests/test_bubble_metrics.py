@@ -1,0 +1,58 @@
+"""The bubble probe's sharp measure and the extremum fit of the Hysing figures."""
+
+import math
+
+import numpy as np
+import pytest
+
+from hybrid_mp.core.grid import Grid
+from hybrid_mp.interface.phase import _simplex_positive, dual_air_fraction
+
+
+def test_simplex_fraction_matches_sampling():
+    """The exact fraction of a triangle / tetrahedron where a linear function is > 0 (every
+    sign pattern) against 200,000 random barycentric samples."""
+    rng = np.random.default_rng(3)
+    for dim in (2, 3):
+        for _ in range(12):
+            v = rng.normal(size=dim + 1)
+            w = rng.dirichlet(np.ones(dim + 1), size=200_000)
+            sampled = float(((w @ v) > 0).mean())
+            exact = float(_simplex_positive(np.sort(v)[None], dim)[0])
+            assert abs(exact - sampled) < 4e-3, (dim, v, exact, sampled)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_sharp_volume_of_a_ball_converges_at_second_order(dim):
+    """The air volume of a ball (phi > 0 inside, a signed distance) from the dual cells'
+    simplex fractions: the error falls about 4x when h halves."""
+    errors = []
+    for res in ((20, 40) if dim == 2 else (12, 24)):
+        g = Grid((1.0,) * dim, res)
+        phi = g.new_field("phi")
+        X, Y, Z = g.coordinates(g.cells)
+        c = (0.47, 0.52, 0.5)
+        r = np.sqrt(sum((x - c0) ** 2 for x, c0 in zip((X, Y, Z)[:dim], c)))
+        phi.data[...] = 0.3 - r
+        vol = dual_air_fraction(phi.data, g.cells.owned_offset, g.cells.own_shape, dim).sum() \
+            * g.cell_volume
+        exact = math.pi * 0.09 if dim == 2 else 4.0 / 3.0 * math.pi * 0.027
+        errors.append(abs(vol / exact - 1))
+    assert errors[1] < errors[0] / 3, errors
+    assert errors[1] < (2e-3 if dim == 2 else 1e-2), errors
+
+
+def test_parabola_vertex_of_a_flat_noisy_maximum():
+    """Samples of a flat maximum with noise of the size of its flatness: the parabola's vertex
+    is far nearer the true one than the largest sample, in time and value."""
+    from hybrid_mp.validation import parabola_extremum
+
+    rng = np.random.default_rng(5)
+    t = np.arange(0.0, 2.0, 0.01)
+    y = 0.24 - 0.05 * (t - 0.921) ** 2 + rng.normal(scale=5e-5, size=t.size)
+    i = int(np.argmax(y))
+    tf, yf = parabola_extremum(t, y, i, 0.1)
+    assert abs(tf - 0.921) < 0.01 and abs(tf - 0.921) < abs(t[i] - 0.921) + 1e-12
+    assert abs(yf - 0.24) < 3e-5
+    tm, ym = parabola_extremum(t, -y, int(np.argmin(-y)), 0.1)  # a minimum the same way
+    assert abs(tm - tf) < 1e-12 and abs(ym + yf) < 1e-12
