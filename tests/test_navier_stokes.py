@@ -95,6 +95,14 @@ def test_one_and_two_ranks_agree_to_solver_tolerance(tmp_path):
         print(f"{key}: max |1 rank - 2 ranks| = {diff:.2e} (field max {ref:.2e})")
         tol = 1e-7 * (scale if key.startswith("velocity") else ref)
         assert diff <= tol, key
+    # the bubble probe's sums (smeared and sharp) over both ranks' blocks
+    last = {n: list(csv.DictReader(open(tmp_path / f"n{n}" / "diagnostics.csv")))[-1]
+            for n in (1, 2)}
+    for key in ("bubble.volume", "bubble.volume_sharp", "bubble.rise_velocity_sharp",
+                "bubble.centroid_y_sharp"):
+        a, b = float(last[1][key]), float(last[2][key])
+        print(f"{key}: 1 rank {a:.10g}, 2 ranks {b:.10g}")
+        assert abs(a - b) <= 1e-7 * abs(a), key
 
 
 @pytest.mark.mpi

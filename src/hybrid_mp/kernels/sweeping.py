@@ -62,7 +62,8 @@ def interface_init(phi, out, fixed, ox, oy, oz, nx, ny, nz, dim, h, cap, keep,
     sheet) is rescaled. keep = 2: an interface cell is divided by its fourth-order central
     |grad phi| (c) where c is off 1 by more than tau, to c's nearest end of [1 - tau, 1 + tau]
     (so its slope comes back to within tau of 1), and held where c is within tau; where c
-    leaves [KEEP_LO, KEEP_HI] (a sheet thinner than the stencil) keep = 1's rule applies.
+    leaves [KEEP_LO, KEEP_HI] or phi changes sign twice along an axis of the 5-cell stencil
+    (a sheet within two cells) keep = 1's rule applies.
     keep = 0: every interface cell is divided by |g|. Other cells get sign * cap (cap = inf
     without a band), fixed = 0.
     """
@@ -98,6 +99,13 @@ def interface_init(phi, out, fixed, ox, oy, oz, nx, ny, nz, dim, h, cap, keep,
                                 g2 += g * g
                                 if keep == 2:
                                     pm2, pp2 = _axis_pair(phi, kk, jj, ii, axis, 2)
+                                    # two sign changes along the stencil: a sheet within
+                                    # two cells, whose slope says nothing (held instead)
+                                    flips = int((pm2 <= 0.0) != (pm <= 0.0)) \
+                                        + int((pm <= 0.0) != water) + int(water != (pp <= 0.0)) \
+                                        + int((pp <= 0.0) != (pp2 <= 0.0))
+                                    if flips > 1:
+                                        c2 = np.inf
                                     c = (8.0 * (pp - pm) - (pp2 - pm2)) / (12.0 * h)
                                     c2 += c * c
                             if cross:
