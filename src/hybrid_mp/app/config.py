@@ -204,11 +204,6 @@ def base_schema():
                                   "(1: first-order fast sweeping; 2: refined to second order "
                                   "near the interface, which stops the interface drift)",
                                   low=1, high=2),
-            "reinit_constraint": Param("none", "str", "local volume constraint of the "
-                                       "reinitialisation (local: Sussman and Fatemi 1999, each "
-                                       "cell's neighbourhood keeps its smeared volume; none: "
-                                       "interface cells held, nothing else)",
-                                       choices=("none", "local")),
             "reinit_interface": Param("hold", "str", "what the reinitialisation does with the "
                                       "interface cells (hold: keep their values while |grad phi| "
                                       "is in [0.5, 2]; rescale: bring their central |grad phi| "

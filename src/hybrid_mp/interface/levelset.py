@@ -115,8 +115,7 @@ class LevelSet(Stage):
         self.advector = Advector(grid, self.config["advection"]["scheme"],
                                  self.config["advection"]["limiter"])
         self.reinit = Reinitializer(grid, band=self.band,
-                                    order=self.config["levelset"]["reinit_order"],
-                                    constraint=self.config["levelset"]["reinit_constraint"])
+                                    order=self.config["levelset"]["reinit_order"])
         # interface cells: held, or their slope brought back to within 2% of 1 (reinit.py)
         self.keep_interface = self.config["levelset"]["reinit_interface"] == "hold" or "rescale"
         if not restart:

@@ -55,19 +55,7 @@ Method
 - With a band, the result is min(band * h, distance) in magnitude: cells beyond the band stay
   clamped at +-band * h.
 
-Signs never change, so the set of water cells (phi <= 0) is exactly preserved (except with
-the local volume constraint, below).
-
-Local volume constraint (constraint="local", levelset.reinit_constraint; after Sussman and
-Fatemi 1999): the interface cells are held, but their neighbours' new distances enter the
-next advection's interpolation of the interface; on a bubble (air inside, R = 10 h) that
-loses air step after step (docs/validation.md, "The bubble's air"). With the constraint the
-result is corrected by phi += lambda H'(phi0) |grad phi0| (phi0 the input, H' the smeared
-delta of half-width 1.5 cells), lambda per cell chosen so that the integral of H'(phi0)
-(phi - phi0) over the cell's 3^d neighbourhood (Simpson weights) vanishes: each
-neighbourhood keeps the smeared volume the input had, to first order. Where the sweeps
-changed nothing lambda is 0, so the map stays idempotent. The correction reaches the cells
-within 1.5 cells of the interface only, interface cells included (a sign may change there).
+Signs never change, so the set of water cells (phi <= 0) is exactly preserved.
 """
 
 import numpy as np
@@ -75,12 +63,6 @@ import numpy as np
 from hybrid_mp.core.profiling import log_event
 from hybrid_mp.errors import SolverError, UsageError
 from hybrid_mp.kernels import NO_MASK, sweeping
-
-
-def _mpi_max():
-    from mpi4py import MPI
-
-    return MPI.MAX
 
 
 class Reinitializer:
@@ -91,8 +73,7 @@ class Reinitializer:
     by more than tol * h in one round of sweeps. order: 1 (first-order Godunov fast sweeping)
     or 2 (then second-order sweeps near the interface; needs ghost width >= 2). max_iterations
     bounds the rounds (sweeps plus
-    exchange); running out raises SolverError on every rank. constraint: "none" or "local"
-    (the local volume constraint of the module docstring).
+    exchange); running out raises SolverError on every rank.
 
     stats after a call: "iterations" (rounds), "sweeps" (2^d per round), "exchanges" (ghost
     refreshes, including the one on entry and the one after the initial values),
@@ -105,13 +86,11 @@ class Reinitializer:
     # (the second-order sweeps converge slowly far from the interface, where nothing needs them).
     SECOND_ORDER_BAND = 8
 
-    CONSTRAINTS = ("none", "local")
     # keep_interface="rescale": interface cells whose central |grad phi| is within this of 1
     # are held (module docstring)
     SLOPE_TOLERANCE = 0.02
 
-    def __init__(self, grid, band=None, tol=1e-12, max_iterations=None, order=2,
-                 constraint="none"):
+    def __init__(self, grid, band=None, tol=1e-12, max_iterations=None, order=2):
         if band is not None and not band > 0:
             raise UsageError(f"reinitialisation band = {band!r}; allowed: a number > 0 or none")
         if not tol >= 0:
@@ -132,12 +111,6 @@ class Reinitializer:
         if order == 2 and grid.ghost < 2:
             raise UsageError("second-order reinitialisation needs a grid ghost width >= 2")
         self.order = int(order)
-        if constraint not in self.CONSTRAINTS:
-            raise UsageError(f"reinitialisation constraint = {constraint!r}; allowed: "
-                             f"{', '.join(self.CONSTRAINTS)}")
-        if constraint == "local" and grid.ghost < 2:
-            raise UsageError("the local volume constraint needs a grid ghost width >= 2")
-        self.constraint = constraint
 
         self.stats = {"sweeps": 0, "exchanges": 0, "max_shift": 0.0, "iterations": 0,
                       "interface_cells": 0}
@@ -198,23 +171,6 @@ class Reinitializer:
                 f"{self.max_iterations} passes (last change {change / g.h:.3g} h)")
         self.stats["exchanges"] += it
         self.stats["iterations2"] = it
-
-    def _keep_local_volume(self, phi0, phi, mask, fa):
-        """The local volume constraint (module docstring) on the owned cells; ghosts
-        refreshed. phi0: the input (ghosts valid in active blocks)."""
-        from hybrid_mp.interface.phase import HALF_WIDTH
-
-        g = self.grid
-        ox, oy, oz, nx, ny, nz = self._dims(phi.layout)
-        num, den, f = (self._buffer(k, phi.data.shape, phi.data.dtype)
-                       for k in ("vol_num", "vol_den", "vol_f"))
-        sweeping.volume_terms(phi0, phi.data, num, den, f, ox, oy, oz, nx, ny, nz, g.dim, g.h,
-                              HALF_WIDTH * g.h, mask, fa)
-        moved = sweeping.volume_correct(phi.data, num, den, f, ox, oy, oz, nx, ny, nz, g.dim,
-                                        mask, fa)
-        phi.update_ghosts()
-        self.stats["exchanges"] += 1
-        self.stats["volume_correction"] = g.comm.allreduce(float(moved), op=_mpi_max())
 
     def _buffer(self, name, shape, dtype):
         """A reused scratch array (uninitialised; the kernels write what they read)."""
@@ -318,8 +274,6 @@ class Reinitializer:
                 phi.update_ghosts()
                 self.stats["exchanges"] += 1
                 self._sweeps(phi, fixed, mask, fa, rows, "iterations_far")
-        if self.constraint == "local":
-            self._keep_local_volume(phi0, phi, mask, fa)
         shift = sweeping.crossing_shift(phi0, phi.data, ox, oy, oz, nx, ny, nz, dim, mask, fa)
         self.stats["max_shift"] = comm.allreduce(float(shift), op=MPI.MAX) * h
         return phi
