@@ -30,8 +30,10 @@ Method
   a curved distance (a reinitialised disc of radius 5 h has central slopes off 1 by more
   than that with second-order differences: rescaling them every step grew the disc by
   4.8% in 130 steps of translation, 1.8% with the 2% tolerance; fourth-order differences
-  with it: +0.71%, as held). Both cells of a crossing are
-  divided by nearly the same factor, so the crossing between them hardly moves.
+  with it: +0.71%, as held). Both cells of a crossing are divided by nearly the same
+  factor, so the crossing between them hardly moves. Cells whose 5-cell stencil changes
+  sign twice (a sheet) are held. Not the default: at corners (Zalesak's slot) the central
+  |grad phi| of a distance is not 1, and the disk lost 4.7% in `pls --quick` (1.1% held).
 - Every other cell starts at sign * inf (sign * band * h with a band) and is min-updated by the
   Godunov upwind discretisation of |grad phi| = 1, in 2^d Gauss-Seidel sweep orders.
 - Second order (order=2, the default; levelset.reinit_order): the first-order fixed point is
