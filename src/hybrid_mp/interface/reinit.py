@@ -17,6 +17,23 @@ Method
   g_a = max(|phi - phi_-|, |phi_+ - phi|) / h, so the estimate never exceeds the linear
   crossing distance along any axis (it is <= h) and stays sane at walls. It uses the input's
   face neighbours only, after a ghost refresh, so it is identical on any partition.
+- Held interface cells keep the slope the advection gave them, and their neighbours are
+  reset to slope 1 from them: where the flow strains the interface (a rising bubble's sides
+  and poles) the held slope drifts from 1 step after step while the cells stay interface
+  cells, and when the interface moves on into a reset neighbour, the crossing is
+  interpolated between two slopes: the interface moves at the wrong speed. On Hysing's
+  bubble (h = 1/40) that lost 2.5% of the air by t = 0.9; a disc in a steady strain gained
+  1% in 25 steps (docs/validation.md, "The bubble's air"). `keep_interface="rescale"`
+  (levelset.reinit_interface) divides an interface cell by its fourth-order central
+  |grad phi| where that is off 1 by more than SLOPE_TOLERANCE (to the band's edge), holds it
+  otherwise: the slope stays within 2% of 1, and the tolerance keeps the map idempotent on
+  a curved distance (a reinitialised disc of radius 5 h has central slopes off 1 by more
+  than that with second-order differences: rescaling them every step grew the disc by
+  4.8% in 130 steps of translation, 1.8% with the 2% tolerance; fourth-order differences
+  with it: +0.71%, as held). Both cells of a crossing are divided by nearly the same
+  factor, so the crossing between them hardly moves. Cells whose 5-cell stencil changes
+  sign twice (a sheet) are held. Not the default: at corners (Zalesak's slot) the central
+  |grad phi| of a distance is not 1, and the disk lost 4.7% in `pls --quick` (1.1% held).
 - Every other cell starts at sign * inf (sign * band * h with a band) and is min-updated by the
   Godunov upwind discretisation of |grad phi| = 1, in 2^d Gauss-Seidel sweep orders.
 - Second order (order=2, the default; levelset.reinit_order): the first-order fixed point is
@@ -70,6 +87,10 @@ class Reinitializer:
     # level-set stage, 8 cells by default); farther, first order from the refined values
     # (the second-order sweeps converge slowly far from the interface, where nothing needs them).
     SECOND_ORDER_BAND = 8
+
+    # keep_interface="rescale": interface cells whose central |grad phi| is within this of 1
+    # are held (module docstring)
+    SLOPE_TOLERANCE = 0.02
 
     def __init__(self, grid, band=None, tol=1e-12, max_iterations=None, order=2):
         if band is not None and not band > 0:
@@ -170,7 +191,8 @@ class Reinitializer:
     def reinitialize(self, phi, keep_interface=False, active=None):
         """Turn the owned values of `phi` into a signed distance, in place; refresh its ghosts.
 
-        keep_interface: hold interface cells at their value rather than rescale them.
+        keep_interface: True: hold interface cells at their value rather than rescale them;
+        "rescale": bring their slope back to within SLOPE_TOLERANCE of 1 (module docstring).
         active (optional, the refinement mask): (fa, mask), mask a uint8 array indexed by
         [kk // fa, jj // fa, ii // fa] of phi's ghosted indices (`kernels.sweeping`): only
         cells of active blocks are initialised and swept, the others keep their values and
@@ -181,6 +203,8 @@ class Reinitializer:
 
     def _reinitialize(self, phi, keep_interface, active):
         g = self.grid
+        if keep_interface == "rescale" and g.ghost < 2:
+            raise UsageError("rescaling the interface cells needs a grid ghost width >= 2")
         lay = phi.layout
         if lay.array_shape != g.cells.array_shape or lay.stagger != g.cells.stagger:
             raise UsageError(f"field {phi.name!r} is not on the grid's cell layout")
@@ -206,8 +230,9 @@ class Reinitializer:
         out = self._buffer("out", lay.own_shape[::-1], phi.data.dtype)
         fixed = self._buffer("fixed", lay.own_shape[::-1], np.uint8)
         n_iface, n_bad = sweeping.interface_init(
-            phi.data, out, fixed, ox, oy, oz, nx, ny, nz, dim, h, self.cap, bool(keep_interface),
-            mask, fa
+            phi.data, out, fixed, ox, oy, oz, nx, ny, nz, dim, h, self.cap,
+            2 if keep_interface == "rescale" else int(bool(keep_interface)),
+            mask, fa, self.SLOPE_TOLERANCE
         )
         counts = comm.allreduce(np.array([n_iface, n_bad], dtype=np.int64), op=MPI.SUM)
         n_iface, n_bad = int(counts[0]), int(counts[1])

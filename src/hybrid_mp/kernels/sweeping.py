@@ -37,8 +37,18 @@ def _on(active, fa, kk, jj, ii):
 
 
 @jit
+def _axis_pair(phi, kk, jj, ii, axis, d):
+    """phi d cells below and above (kk, jj, ii) along axis (0: x, 1: y, 2: z)."""
+    if axis == 0:
+        return phi[kk, jj, ii - d], phi[kk, jj, ii + d]
+    if axis == 1:
+        return phi[kk, jj - d, ii], phi[kk, jj + d, ii]
+    return phi[kk - d, jj, ii], phi[kk + d, jj, ii]
+
+
+@jit
 def interface_init(phi, out, fixed, ox, oy, oz, nx, ny, nz, dim, h, cap, keep,
-                   active, fa):
+                   active, fa, tau=0.0):
     """Initial values of the owned cells; returns (interface cells, non-finite inputs).
 
     `phi` must have valid ghosts. A cell with a sign change to a face neighbour is an interface
@@ -46,10 +56,16 @@ def interface_init(phi, out, fixed, ox, oy, oz, nx, ny, nz, dim, h, cap, keep,
     one-sided difference), fixed = 1. Because the difference towards a crossing neighbour is
     part of g, |out| never exceeds the linear crossing distance along any axis (<= h), and the
     larger one-sided difference stays valid at walls, where the mirrored ghost makes the
-    backward difference zero. With `keep`, interface cells keep their value instead while
+    backward difference zero. With keep = 1, interface cells keep their value instead while
     their |g| is in [KEEP_LO, KEEP_HI]: that map is idempotent, so reinitialising every step
     never moves the interface; a cell whose level set has gone flat or steep (a collapsing
-    sheet) is rescaled. Other cells get sign * cap (cap = inf without a band), fixed = 0.
+    sheet) is rescaled. keep = 2: an interface cell is divided by its fourth-order central
+    |grad phi| (c) where c is off 1 by more than tau, to c's nearest end of [1 - tau, 1 + tau]
+    (so its slope comes back to within tau of 1), and held where c is within tau; where c
+    leaves [KEEP_LO, KEEP_HI] or phi changes sign twice along an axis of the 5-cell stencil
+    (a sheet within two cells) keep = 1's rule applies.
+    keep = 0: every interface cell is divided by |g|. Other cells get sign * cap (cap = inf
+    without a band), fixed = 0.
     """
     n_iface = 0
     n_bad = 0
@@ -74,24 +90,39 @@ def interface_init(phi, out, fixed, ox, oy, oz, nx, ny, nz, dim, h, cap, keep,
                             water = p <= 0.0
                             cross = False
                             g2 = 0.0
+                            c2 = 0.0
                             for axis in range(dim):
-                                if axis == 0:
-                                    pm = phi[kk, jj, ii - 1]
-                                    pp = phi[kk, jj, ii + 1]
-                                elif axis == 1:
-                                    pm = phi[kk, jj - 1, ii]
-                                    pp = phi[kk, jj + 1, ii]
-                                else:
-                                    pm = phi[kk - 1, jj, ii]
-                                    pp = phi[kk + 1, jj, ii]
+                                pm, pp = _axis_pair(phi, kk, jj, ii, axis, 1)
                                 if ((pm <= 0.0) != water) or ((pp <= 0.0) != water):
                                     cross = True
                                 g = max(abs(p - pm), abs(pp - p)) / h
                                 g2 += g * g
+                                if keep == 2:
+                                    pm2, pp2 = _axis_pair(phi, kk, jj, ii, axis, 2)
+                                    # two sign changes along the stencil: a sheet within
+                                    # two cells, whose slope says nothing (held instead)
+                                    flips = int((pm2 <= 0.0) != (pm <= 0.0)) \
+                                        + int((pm <= 0.0) != water) + int(water != (pp <= 0.0)) \
+                                        + int((pp <= 0.0) != (pp2 <= 0.0))
+                                    if flips > 1:
+                                        c2 = np.inf
+                                    c = (8.0 * (pp - pm) - (pp2 - pm2)) / (12.0 * h)
+                                    c2 += c * c
                             if cross:
                                 # g2 > 0: the crossing neighbour differs from p (one is <= 0, one > 0)
                                 gn = np.sqrt(g2)
-                                hold = keep and KEEP_LO <= gn <= KEEP_HI
+                                if keep == 2:  # slope held within 1 +- tau (central |grad phi|)
+                                    cn = np.sqrt(c2)
+                                    hold = False
+                                    if KEEP_LO <= cn <= KEEP_HI:
+                                        if abs(cn - 1.0) <= tau:
+                                            hold = True
+                                        else:
+                                            gn = cn / min(max(cn, 1.0 - tau), 1.0 + tau)
+                                    elif KEEP_LO <= gn <= KEEP_HI:
+                                        hold = True
+                                else:
+                                    hold = keep == 1 and KEEP_LO <= gn <= KEEP_HI
                                 d = min(abs(p) if hold else abs(p) / gn, cap)
                                 if not water and d <= 0.0:
                                     d = TINY  # an underflow must not turn air (phi > 0) into water
@@ -381,4 +412,3 @@ def copy_active(src, dst, ox, oy, oz, nx, ny, nz, active, fa):
                                 dst[kk, jj, ii] = src[kk, jj, ii]
                             else:
                                 dst[kk, jj, ii] = src[k, j, i]
-
