@@ -200,3 +200,39 @@ def test_docs_list_every_config_key():
     missing = [f"{s}.{k}" for s, ps in cfg.base_schema().items() for k in ps
                if f"`{s}.{k}`" not in text]
     assert not missing, f"docs/scenes.md lacks {missing}"
+
+
+LATE_WRAPPER = """
+from hybrid_mp.stack import init_petsc, release_petsc_objects
+
+PETSc = init_petsc()
+from mpi4py import MPI
+
+rank = MPI.COMM_WORLD.rank
+
+
+class Run:  # what a finished run holds: a DMDA and a parallel Vec that references it
+    pass
+
+
+run = Run()
+run.da = PETSc.DMDA().create([8, 8], stencil_width=1)
+run.vec = run.da.createGlobalVec()
+late = run.da if rank == 1 else None  # rank 1's collector frees this wrapper later
+release_petsc_objects(run)
+del run
+late = None
+print(f"rank {rank} released", flush=True)
+"""
+
+
+def test_a_wrapper_one_rank_frees_late_does_not_hang_the_exit(mpi_script):
+    """release_petsc_objects(run) destroys the PETSc objects the run holds, in one order on
+    every rank, so a wrapper that one rank's garbage collector frees only after the collective
+    clean-up holds nothing. With the clean-up alone (gc + garbage_cleanup, as the command line
+    did until now) this script hung at exit: on rank 1 the DMDA went to petsc4py's garbage
+    after the clean-up, and petsc4py's exit clean-up had rank 1 in the garbage's gather and
+    rank 0 in MPI_Comm_dup (measured: killed by a 60 s timeout; the same wait kept a 2-rank
+    pour of 2 steps from exiting)."""
+    out = mpi_script(LATE_WRAPPER)(nprocs=2, timeout=120)
+    assert sorted(out.split("\n")[:2]) == ["rank 0 released", "rank 1 released"], out

@@ -63,22 +63,56 @@ def petsc():
     return init_petsc()
 
 
-def release_petsc_objects():
-    """Collective: destroy the PETSc objects Python has dropped, on every rank together.
+def release_petsc_objects(*roots):
+    """Collective: destroy the PETSc objects reachable from `roots` (e.g. a finished
+    Simulation), in the same order on every rank, then the ones Python has dropped.
 
-    petsc4py (3.18) hands a parallel object that Python frees to a deferred, collective
-    clean-up; objects in reference cycles are freed whenever each rank's garbage collector runs,
-    which differs between ranks, and PetscFinalize then waited forever in that clean-up's
-    allreduce (seen: finished 2- and 3-rank runs hung at exit, one rank in
-    PetscGarbageCleanup). Collecting and cleaning up at one point on every rank keeps them in
-    step. Nothing to do where PETSc was never loaded.
+    petsc4py (3.18) frees the PETSc object of a parallel wrapper that Python drops with
+    PetscObjectDelayedDestroy: the object goes to a per-communicator garbage only if its PETSc
+    reference count reaches zero there (a Vec's DMDA is still held by the Vec, a KSP's Mat by
+    the KSP), and the collective PetscGarbageCleanup destroys what every rank has put there.
+    Python's garbage collector frees a reference cycle in an order that depends on each rank's
+    own collection history, so the ranks can end with different garbage; at exit petsc4py's
+    own clean-up then finds PETSC_COMM_WORLD with PETSc's inner communicator on one rank only:
+    that rank waits in the garbage's gather, the other in MPI_Comm_dup (seen: a 2-rank pour
+    of 2 steps hung at exit), and objects left for PetscFinalize to destroy on one rank can
+    crash there (make demo at 483e54a: SEGV after the run, exit 59). Destroying the objects
+    outright, in one order, leaves no garbage to disagree about; the wrappers Python frees
+    afterwards hold nothing. Then, as before, what Python dropped is collected and cleaned up
+    at one point on every rank. Nothing to do where PETSc was never loaded.
     """
     if "petsc4py.PETSc" not in sys.modules:
         return
     import gc
 
+    for obj in _petsc_objects(roots):
+        obj.destroy()
     gc.collect()
     sys.modules["petsc4py.PETSc"].garbage_cleanup()
+
+
+def _petsc_objects(roots):
+    """The petsc4py objects reachable from `roots`, each once, depth first in the order of
+    each object's references (attribute dicts and lists in insertion order): the same on every
+    rank for objects every rank built alike. Modules, classes, functions and numba's
+    dispatchers are not followed (they lead to everything else)."""
+    import gc
+    import types
+
+    PETSc = sys.modules["petsc4py.PETSc"]
+    stop = (type, types.ModuleType, types.FunctionType, types.BuiltinFunctionType,
+            types.CodeType, types.FrameType)
+    found, seen, todo = [], set(), list(reversed(roots))
+    while todo:
+        obj = todo.pop()
+        if id(obj) in seen or isinstance(obj, stop) or \
+                type(obj).__module__.startswith(("numba", "llvmlite")):
+            continue
+        seen.add(id(obj))
+        if isinstance(obj, PETSc.Object):
+            found.append(obj)
+        todo.extend(reversed(gc.get_referents(obj)))
+    return found
 
 
 def mpi():

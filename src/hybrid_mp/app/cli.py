@@ -230,13 +230,15 @@ def _main(argv):
         kept = latest_checkpoint(outdir)
         raise OutputError(f"{exc}; the last good checkpoint is {kept} (resume with --restart "
                           f"{outdir} once there is space)" if kept else f"{exc}") from None
+    status = 0
     if sim.stopped_by is not None:
         if _rank() == 0:
             print(resume_message(sim, outdir), file=sys.stderr)
-        return EXIT_RESUME
-    if _rank() == 0 and not args.quiet:
+        status = EXIT_RESUME
+    elif _rank() == 0 and not args.quiet:
         print(f"output in {outdir}; {hint}")
-    return 0
+    release_petsc_objects(sim)  # in one order on every rank: no garbage left to disagree on
+    return status
 
 
 def resume_message(sim, outdir):

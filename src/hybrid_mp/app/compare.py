@@ -180,9 +180,10 @@ def main(argv, parser_class=argparse.ArgumentParser):
             if root:
                 print(f"{cli.resume_message(sim, run_dirs[v.name])}; the comparison stopped "
                       f"with variant {v.name}: run it again with --overwrite", file=sys.stderr)
+            release_petsc_objects(sim)
             return EXIT_RESUME
+        release_petsc_objects(sim)  # before the next variant builds its own, in one order
         del sim
-        release_petsc_objects()  # before the next variant builds its own
     from hybrid_mp.stack import mpi
 
     command = shlex.join(["hybrid-mp", "compare", *argv])
