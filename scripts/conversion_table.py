@@ -8,7 +8,8 @@ the air burst so far, the pockets' air vented to the open air so far, the entrai
 (conversion.entrained_air), the conversions so far each way; then per run the steps, the wall
 seconds of the steps and the share of the bubble and conversion stages, and RUN_ON's
 entrained-air budget: the air at the start + what the bubble stage created (escaped markers)
-+ what the level set pinched off (formed) against what the pockets and bubbles hold plus what
++ what the level set pinched off (formed) + the smeared band's air that pockets turned into
+bubbles took beyond their labels (band) against what the pockets and bubbles hold plus what
 burst and vented; the difference is what the level set made or lost in the pockets
 (conversion.levelset_air_total), the drift, given as a share of the air that came in.
 """
@@ -73,11 +74,13 @@ def main():
         first = on[0]
         start = float(first["conversion.pocket_air"]) + float(first["conversion.bubble_air"])
         formed = float(last["conversion.formed_air_total"])
+        band = float(last.get("conversion.band_air_total") or 0.0)
         vented = float(last["conversion.vented_air_total"])
         drift = float(last["conversion.levelset_air_total"])
-        came = start + created + formed
+        came = start + created + formed + band
         print(f"on: budget: at the start {start * 1e6:.4f} + created {created * 1e6:.4f} + formed "
-              f"by the level set {formed * 1e6:.4f} = {came * 1e6:.4f} cm^3 came in; pockets + "
+              f"by the level set {formed * 1e6:.4f} + band air the pockets turned into bubbles "
+              f"took {band * 1e6:.4f} = {came * 1e6:.4f} cm^3 came in; pockets + "
               f"bubbles + burst + vented {vented * 1e6:.4f} = "
               f"{float(last['conversion.entrained_air']) * 1e6:.4f} cm^3; the level set's "
               f"change of the pockets' air {drift * 1e6:+.4f} cm^3 = {100 * drift / came:+.2f}% "

@@ -200,6 +200,16 @@ def test_pocket_to_bubbles_and_back_within_2_percent(tmp_path):
     assert r["fig2"]["to_bubbles"] == 1 and r["bubbles2"] >= 2  # one pocket, several bubbles
     assert abs(r["air2"] - r["air0"]) < 1e-9 * r["air0"]  # its cells became water ...
     assert abs(r["bubble_air2"] / pocket - 1.0) < 1e-9  # ... and its air is in the bubbles
+    # the budget: what the bubbles took beyond the pocket's labelled cells (their smeared band
+    # one face step further out) is band air, not a change the level set made to the pockets:
+    # the search after the round trip finds the pockets' air where the budget left it
+    f2, f3 = r["fig2"], r["fig3"]
+    print({k: (f2[k], f3[k]) for k in ("to_bubbles_air", "band_air", "levelset_air", "pocket_air")})
+    assert f2["band_air"] > 0
+    assert abs(f3["levelset_air"]) < 1e-9 * pocket  # was +band_air before band_air was counted
+    came = f3["created_air_total"] + f3["formed_air_total"] + f3["band_air_total"] \
+        + f3["levelset_air_total"]
+    assert abs(f3["entrained_air"] - came) < 1e-12 * pocket
     assert r["fig3"]["to_levelset"] == 1 and r["bubbles3"] == 0
     back = (r["air3"] - r["air0"]) / pocket
     print(f"pocket {pocket:.4e} -> bubbles -> level set: {back:.5f} of its air")
@@ -219,6 +229,41 @@ def test_a_cluster_at_the_surface_stays_sph(tmp_path):
     assert len(rec["before"]["id"]) > 30 and len(rec["after"]["id"]) == len(rec["before"]["id"])
     assert fig["refused"] == 1 and fig["to_levelset"] == 0
     assert rec["air_after"] == rec["air_before"]
+
+
+def test_a_pinched_off_pocket_is_formed_air_with_the_cells_it_swept():
+    """The budget's FORMED term: a pocket that holds a cell of the open air of the last search
+    pinched off from it; all its air outside the pocket cells of then is formed air, also that
+    in cells that were water then (the closing interface swept over them): counting only the
+    cells that were open air put those in the level set's drift. A pocket that grew into water
+    without touching the open air of then keeps that growth in the drift (levelset_air)."""
+    from types import SimpleNamespace
+
+    from mpi4py import MPI
+
+    from hybrid_mp.conversion import stage as S
+    from hybrid_mp.interface.phase import heaviside_water
+    from hybrid_mp.interface.pockets import POCKET, WATER
+
+    h = 0.01
+    phi = np.full((1, 1, 6), -2 * h)
+    phi[0, 0, :3] = [0.5 * h, 0.3 * h, -0.2 * h]  # pocket 0 (new: one cell was open air)
+    phi[0, 0, 4:] = [0.4 * h, 0.1 * h]  # pocket 4 (it was a pocket; one cell was water)
+    labels = np.array([[[0, 0, 0, WATER, 4, 4]]])
+    prev = np.array([[[S.OPEN_CELL, S.WATER_CELL, S.WATER_CELL, S.WATER_CELL, S.POCKET_CELL,
+                       S.WATER_CELL]]])
+    conv = S.Conversion.__new__(S.Conversion)
+    conv.previous = SimpleNamespace(owned=prev)
+    conv.h, conv.dim = h, 1
+    conv.grid = SimpleNamespace(comm=MPI.COMM_SELF)
+    air = (1.0 - heaviside_water(phi, h)) * h
+    table = np.zeros(2, POCKET)
+    table["label"], table["volume"] = [0, 4], [air[0, 0, :3].sum(), air[0, 0, 4:].sum()]
+    meta = {"conversion_pocket_air": float(air[0, 0, 4])}  # pocket 4 as the last search left it
+    out = conv._pocket_budget(meta, phi, labels, S._classes(labels), table)
+    assert out["formed_air"] == pytest.approx(air[0, 0, :3].sum(), rel=1e-12)
+    assert out["vented_air"] == 0.0
+    assert out["levelset_air"] == pytest.approx(air[0, 0, 5], rel=1e-12)  # pocket 4's growth
 
 
 def test_bad_conversion_keys_are_one_line_errors():
@@ -290,7 +335,7 @@ def test_a_restart_across_a_conversion_equals_the_uninterrupted_run(tmp_path):
         assert np.array_equal(a["particles"]["bubbles"][col], b["particles"]["bubbles"][col]), col
     rows_a, rows_b = diagnostics(tmp_path / "whole"), diagnostics(tmp_path / "part")
     keys = [k for k in rows_a[0] if k.startswith("conversion.") and k != "conversion.wall"]
-    assert len(keys) == 33
+    assert len(keys) == 35
     assert [[r[k] for k in keys] for r in rows_a] == [[r[k] for k in keys] for r in rows_b]
     assert sum(int(r["conversion.to_levelset"]) for r in rows_a[1:]) == 1
     assert rows_a[-1]["conversion.to_levelset_total"] == "1"

@@ -51,8 +51,8 @@ are running sums over the run, kept across restarts):
   searched          1 on the steps that labelled pockets and clusters, else 0
   pockets           pockets inside the water (last search, plus the clusters written into
                     the level set and minus the pockets turned into bubbles since)
-  pocket_air        their air (last search, minus the pockets turned into bubbles, plus the
-                    air written into the level set since)
+  pocket_air        their air (last search, minus the air of the pockets turned into bubbles,
+                    plus the air written into the level set since)
   bubble_air        air in the bubbles after this stage
   created_air_total air of the bubbles the bubble stage made (escaped markers, sources)
   burst, burst_air  bubbles that burst at the surface this step, and their air
@@ -72,18 +72,24 @@ are running sums over the run, kept across restarts):
                     "pocket_class" keeps each cell's class at the last search, after its
                     conversions)
   formed_air        air the level set pinched off from the open air since the last search:
-                    the air now in pocket cells that were open air then
+                    all the air of the pockets that hold a cell that was open air then,
+                    outside the cells that were pocket cells then (the water cells the
+                    closing interface swept over in the meantime included)
+  band_air          air the pockets turned into bubbles this step took from the water cells
+                    of the smeared band beyond their labels (part of to_bubbles_air that no
+                    pocket held: it enters the entrained air here)
   levelset_air      the rest of the pockets' air change since the last search: what the level
                     set's advection, reinitialisation and markers gained (+) or lost (-)
   burst_air_total, absorbed_air_total, to_levelset_air_total, to_bubbles_air_total,
-  air_error_total, vented_air_total, formed_air_total, levelset_air_total
+  air_error_total, vented_air_total, formed_air_total, band_air_total, levelset_air_total
                     the running sums of those
   to_levelset_total, to_bubbles_total, absorbed_total, burst_total  running counts
   entrained_air     pocket_air + bubble_air + burst_air_total + vented_air_total: the entrained
                     air there is plus what has left through the surface (absorbed air is
                     inside pocket_air, or in bubble_air once its pocket turned into bubbles).
                     The budget closes by construction: entrained_air = the air at the start
-                    + created_air_total + formed_air_total + levelset_air_total, so
+                    + created_air_total + formed_air_total + band_air_total
+                    + levelset_air_total, so
                     levelset_air_total is the drift (the air the level set lost or made)
   momentum          |P_in - P_out| given to the grid this step
 """
@@ -112,14 +118,14 @@ BURST = "burst_bubbles"  # the hand-over the bubble stage puts its burst bubbles
 TOTALS = ("created_air_total", "burst_air_total", "absorbed_air_total", "to_levelset_air_total",
           "to_bubbles_air_total", "air_error_total", "to_levelset_total", "to_bubbles_total",
           "absorbed_total", "burst_total", "formed_air_total", "vented_air_total",
-          "levelset_air_total")
+          "levelset_air_total", "band_air_total")
 STEP = ("searched", "burst", "burst_air", "absorbed", "absorbed_air", "to_levelset",
         "to_levelset_air", "refused", "to_bubbles", "to_bubbles_air", "levelset_air_change",
-        "air_error", "formed_air", "vented_air", "levelset_air", "momentum")
+        "air_error", "formed_air", "vented_air", "band_air", "levelset_air", "momentum")
 KEYS = ("searched", "pockets", "pocket_air", "bubble_air", "created_air_total", "burst",
         "burst_air", "absorbed", "absorbed_air", "to_levelset", "to_levelset_air", "refused",
         "to_bubbles", "to_bubbles_air", "levelset_air_change", "air_error", "formed_air",
-        "vented_air", "levelset_air", *TOTALS[1:], "entrained_air", "momentum")
+        "vented_air", "band_air", "levelset_air", *TOTALS[1:], "entrained_air", "momentum")
 # what a leaf cell was at the last search (the field "pocket_class", checkpointed)
 WATER_CELL, OPEN_CELL, POCKET_CELL = 0.0, 1.0, 2.0
 
@@ -179,6 +185,8 @@ class Conversion(Stage):
             state.meta["conversion_pockets"] = float(len(pockets.table))
             state.meta["conversion_pocket_air"] = float(pockets.table["volume"].sum())
             state.meta["conversion_bubble_air"] = self._bubble_air()
+        for key in TOTALS:  # a checkpoint of a version without some of the sums
+            state.meta.setdefault(f"conversion_{key}", 0.0)
         self._figures = self._measure(state, {}, state.meta["conversion_bubble_air"])
 
     # -- one step --------------------------------------------------------------------------
@@ -199,7 +207,7 @@ class Conversion(Stage):
         bubble_air_after = self._bubble_air()
         meta["conversion_bubble_air"] = bubble_air_after
         for key in ("burst_air", "absorbed_air", "to_levelset_air", "to_bubbles_air",
-                    "air_error", "formed_air", "vented_air", "levelset_air"):
+                    "air_error", "formed_air", "vented_air", "band_air", "levelset_air"):
             meta[f"conversion_{key}_total"] += step[key]
         for key in ("to_levelset", "to_bubbles", "absorbed", "burst"):
             meta[f"conversion_{key}_total"] += step[key]
@@ -214,7 +222,7 @@ class Conversion(Stage):
         table, labels = pockets.table, pockets.labels
         out = {"searched": 1.0}
         classes = _classes(labels)
-        out.update(self._pocket_budget(state.meta, phi.owned, classes, table))
+        out.update(self._pocket_budget(state.meta, phi.owned, labels, classes, table))
         state.meta["conversion_pockets"] = float(len(table))
         state.meta["conversion_pocket_air"] = float(table["volume"].sum())
         # 2. burst bubbles in a pocket are absorbed, the others burst
@@ -237,7 +245,7 @@ class Conversion(Stage):
         index = _global_index(self.leaf, lay)[0][owned]
         centres = self.leaf.coordinates(lay, ghosted=False)
         r_max = self.r_max_cells * h
-        pocket_air = 0.0
+        pocket_air = held = 0.0
         for row in small:
             extra = float(a_air[absorbed["label"] == row["label"]].sum())
             mine = self._pocket_cells(labels, row["label"], work[owned])
@@ -250,9 +258,13 @@ class Conversion(Stage):
             new_pos.append(pos)
             new_rad.append(rad)
             pocket_air += gone
+            held += float(row["volume"])
         new_pos, new_rad = np.concatenate(new_pos), np.concatenate(new_rad)
         out["to_bubbles"] = float(len(small))
         out["to_bubbles_air"] = pocket_air
+        # the band cells beyond the pockets' labels gave air no pocket held: it joins the
+        # entrained air here (it was the level set's, not a pocket's)
+        out["band_air"] = pocket_air - held
         classes[work[owned] != phi.owned] = WATER_CELL  # the pockets that became bubbles
         before_writes = work[owned].copy()
         # 2. (cont.) bubbles absorbed into the pockets that stay: eq. 14 into that pocket
@@ -280,23 +292,29 @@ class Conversion(Stage):
         # the pockets after the writes (until the next search): those that stayed, with the air
         # written into them, and the clusters as pockets of their own
         state.meta["conversion_pockets"] += out["to_levelset"] - out["to_bubbles"]
-        state.meta["conversion_pocket_air"] += (out["to_levelset_air"] + into_levelset
-                                                - out["to_bubbles_air"])
+        state.meta["conversion_pocket_air"] += out["to_levelset_air"] + into_levelset - held
         out["air_error"] = out["levelset_air_change"] - (
             out["to_levelset_air"] + into_levelset - out["to_bubbles_air"])
         return out
 
-    def _pocket_budget(self, meta, phi, classes, table):
+    def _pocket_budget(self, meta, phi, labels, classes, table):
         """Collective: what happened to the pockets' air since the last search (after its
         conversions), from each cell's class then (`self.previous`) and now: VENTED, the air
         now in open-air cells that were pocket cells (pockets that joined the atmosphere);
-        FORMED, the air now in pocket cells that were open air (air the level set pinched
-        off); LEVELSET_AIR, the rest of the change of the pockets' air (what the level set's
-        advection, reinitialisation and markers did to it; + gained, - lost)."""
+        FORMED, the air the level set pinched off from the open air: a pocket that holds a
+        cell of the open air of then is new from it, and all its air outside the pocket
+        cells of then counts, the cells of water then that the closing interface swept over
+        in the meantime included (counting only the cells that were open air left those in
+        the drift); LEVELSET_AIR, the rest of the change of the pockets' air (what the level
+        set's advection, reinitialisation and markers did to it; + gained, - lost)."""
         prev = self.previous.owned
         cell_air = 1.0 - heaviside_water(phi, self.h)
         vented = self._sum(float(cell_air[(prev == POCKET_CELL) & (classes == OPEN_CELL)].sum()))
-        formed = self._sum(float(cell_air[(prev == OPEN_CELL) & (classes == POCKET_CELL)].sum()))
+        mine = np.unique(labels[(prev == OPEN_CELL) & (labels >= 0)])
+        comm = self.grid.comm
+        pinched = np.unique(np.concatenate(comm.allgather(mine))) if comm.size > 1 else mine
+        new = np.isin(labels, pinched) & (prev != POCKET_CELL)
+        formed = self._sum(float(cell_air[new].sum()))
         vented, formed = vented * self.h**self.dim, formed * self.h**self.dim
         change = float(table["volume"].sum()) - meta["conversion_pocket_air"]
         return {"vented_air": vented, "formed_air": formed,
