@@ -53,7 +53,7 @@ CASES = [
 ]
 
 
-@pytest.mark.parametrize("method", ["ghost-fluid", "harmonic", "heaviside"])
+@pytest.mark.parametrize("method", ["ghost-fluid", "harmonic", "heaviside", "fraction"])
 @pytest.mark.parametrize("dim,boundary,periodic", CASES)
 def test_projection_is_divergence_free(dim, boundary, periodic, method):
     g = _grid(dim, periodic=periodic)
@@ -116,6 +116,40 @@ def test_heaviside_density_gives_air_beside_water_a_share_of_its_inertia():
     assert rho > 100 * RHO_A
 
 
+def test_fraction_density_is_the_water_share_of_each_faces_dual_cell():
+    """pressure.density = "fraction": across a plane interface the faces normal to it get
+    ghost-fluid's theta, those along it the water share of their dual cell; an air film 0.2 h
+    thick through a row of cell centres (both cells of its faces air: ghost-fluid gives them
+    air's density) gets the film's 0.8 share of water, exactly; far from it, the phases'."""
+    g = _grid(2, 32)
+    phi = g.new_field("phi")
+    y_cells = g.coordinates(g.cells)[1]
+    phi.data[...] = y_cells - 0.5 - 0.25 * g.h  # cell centres at -0.75 h, +0.25 h, +1.25 h
+    phi.update_ghosts()
+    sharp = face_coefficients(g, phi, RHO_W, RHO_A, "ghost-fluid")
+    frac = face_coefficients(g, phi, RHO_W, RHO_A, "fraction")
+    inner = lambda d: (lambda X: (X[0] > 0) & (X[0] < 1) & (X[1] > 0) & (X[1] < 1))(  # noqa: E731
+        [np.broadcast_to(c, frac[d].shape) for c in g.coordinates(g.faces[d])])
+    np.testing.assert_allclose(frac[1][inner(1)], sharp[1][inner(1)], rtol=1e-12)
+    y = np.broadcast_to(g.coordinates(g.faces[0])[1], frac[0].shape)
+    rho = 1.0 / frac[0]
+    for distance, share in ((-0.75, 1.0), (0.25, 0.25), (1.25, 0.0)):
+        row = inner(0) & np.isclose(y, 0.5 + (0.25 + distance) * g.h)
+        assert row.any()
+        np.testing.assert_allclose(rho[row], share * RHO_W + (1 - share) * RHO_A, rtol=1e-12)
+    film_y = 0.5 + 0.5 * g.h  # a row of cell centres
+    phi.data[...] = 0.1 * g.h - np.abs(y_cells - film_y)
+    phi.update_ghosts()
+    sharp = face_coefficients(g, phi, RHO_W, RHO_A, "ghost-fluid")[0]
+    frac = face_coefficients(g, phi, RHO_W, RHO_A, "fraction")[0]
+    film = inner(0) & np.isclose(y, film_y)
+    far = inner(0) & (np.abs(y - film_y) > 1.5 * g.h)
+    assert film.any() and far.any()
+    np.testing.assert_allclose(1 / sharp[film], RHO_A, rtol=1e-12)
+    np.testing.assert_allclose(1 / frac[film], 0.8 * RHO_W + 0.2 * RHO_A, rtol=1e-12)
+    np.testing.assert_allclose(1 / frac[far], RHO_W, rtol=1e-12)
+
+
 def test_inflow_face_keeps_its_velocity():
     g = _grid(2, 48)
     phi = _bubble_phi(g)
@@ -140,7 +174,7 @@ def test_inflow_face_keeps_its_velocity():
 
 
 # (2) hydrostatics -----------------------------------------------------------------------------
-@pytest.mark.parametrize("method", ["ghost-fluid", "harmonic", "heaviside"])
+@pytest.mark.parametrize("method", ["ghost-fluid", "harmonic", "heaviside", "fraction"])
 @pytest.mark.parametrize("dim,top", [(2, "free-slip"), (2, "open"), (3, "free-slip"), (3, "open")])
 def test_hydrostatic_pool_stays_at_rest(dim, top, method):
     """Water below 0.6 (vertical = last axis), air above; u* = -dt g on the vertical faces."""

@@ -83,7 +83,10 @@ def base_schema():
                              "cell centres), harmonic (of the two cells' sharp densities) or "
                              "heaviside (smeared over 1.5 cells either side, Sussman et al. "
                              "1994: air films thinner than a cell are not accelerated 1000x "
-                             "faster than the water beside them; interface/phase.py)",
+                             "faster than the water beside them) or fraction (the water "
+                             "fraction of the face's dual cell, Basilisk's rule: ghost-fluid "
+                             "across the interface, a sub-cell air film between water surfaces "
+                             "gets its share of water; interface/phase.py)",
                              choices=FACE_DENSITY_METHODS),
             "div_tol": Param(0.0, "float", "also stop the pressure solve once the RMS over "
                              "the cells of dt * div u (the relative volume change per step) is "

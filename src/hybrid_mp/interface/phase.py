@@ -20,7 +20,36 @@ def water_volume(phi):
     return phi.sum(heaviside_water(phi.owned, phi.grid.h)) * phi.grid.cell_volume
 
 
-METHODS = ("ghost-fluid", "harmonic", "heaviside")  # pressure.density: the face coefficient rules
+METHODS = ("ghost-fluid", "harmonic", "heaviside", "fraction")  # pressure.density: the face rules
+
+
+def dual_cell_fraction(grid, a, d):
+    """The water fraction of each face's dual cell (the face's momentum control volume: half a
+    cell either side of the face along d, one cell across) from the cell-centred level set `a`
+    (ghosted array), in the index space of `grid.faces[d]`: phi interpolated (multilinearly,
+    from the cell centres) to the 2^dim centres of the dual cell's sub-cubes of side h/2, each
+    sub-cube's water fraction that of a plane normal to an axis at distance phi, clip(1/2 -
+    2 phi / h, 0, 1), averaged. Exact for a plane normal to an axis: for one normal to d it is
+    ghost-fluid's theta, for one along d the share of the dual cell beside it (ghost-fluid's
+    two-sample estimate gives 0 or 1 there). Cells missing at the block's edge reuse their
+    neighbour (as `cells_beside_faces`)."""
+    lo, hi = grid.cells_beside_faces(a, d)
+    points = [0.75 * lo + 0.25 * hi, 0.25 * lo + 0.75 * hi]
+    for e in range(grid.dim):
+        if e == d:
+            continue
+        ax, n = 2 - e, lo.shape[2 - e]
+        pad = [(0, 0)] * 3
+        pad[ax] = (1, 1)
+        across = []
+        for p in points:
+            q = np.pad(p, pad, mode="edge")
+            for side in (0, 2):  # the neighbour row below and above along e
+                sl = [slice(None)] * 3
+                sl[ax] = slice(side, side + n)
+                across.append(0.75 * p + 0.25 * q[tuple(sl)])
+        points = across
+    return sum(np.clip(0.5 - 2.0 * p / grid.h, 0.0, 1.0) for p in points) / len(points)
 
 
 def face_coefficients(grid, phi, rho_water, rho_air, method="ghost-fluid"):
@@ -40,6 +69,15 @@ def face_coefficients(grid, phi, rho_water, rho_air, method="ghost-fluid"):
         and the water volume already use. Air within 1.5 cells of water gets a share of its
         inertia, so an air film thinner than the grid can resolve is not accelerated 1000x
         faster than the water beside it (docs/validation.md, "The pour's jet impact").
+    fraction: rho_f = theta rho_water + (1 - theta) rho_air with theta the water fraction of
+        the face's dual cell (`dual_cell_fraction`): the mass of the control volume the face's
+        momentum lives in, as a finite-volume scheme has it (Basilisk's two-phase.h: the face
+        density from the mean of the cells' volume fractions, Popinet 2009; the sub-cell rule
+        `refinement.face_coefficients` uses with grid.levels > 0). Where the interface crosses
+        the face's axis it is ghost-fluid's theta; a face beside an interface along its axis
+        gets the share of water its dual cell holds, so an air film thinner than a cell
+        between two water surfaces moves with them (docs/validation.md, "The pour's jet
+        impact"); faces more than half a cell from the interface keep their phase's density.
     Faces at the edge of the ghosted block that miss one neighbour cell use the other one.
     """
     if method not in METHODS:
@@ -54,7 +92,10 @@ def face_coefficients(grid, phi, rho_water, rho_air, method="ghost-fluid"):
     for d in range(grid.dim):
         pl, pr = grid.cells_beside_faces(a, d)
         assert pl.shape == grid.faces[d].array_shape, (pl.shape, grid.faces[d].array_shape)
-        if method == "heaviside":
+        if method == "fraction":
+            theta = dual_cell_fraction(grid, a, d)
+            beta = 1.0 / (theta * rho_water + (1.0 - theta) * rho_air)
+        elif method == "heaviside":
             hl, hr = heaviside_water(pl, grid.h), heaviside_water(pr, grid.h)
             beta = 1.0 / (rho_air + (rho_water - rho_air) * 0.5 * (hl + hr))
         elif method == "ghost-fluid":
