@@ -220,9 +220,11 @@ MPI_SCRIPT = textwrap.dedent("""
             a[sl] = v
         return a
 
-    for name, dim, res, periodic, boundary in [
-        ("closed2d", 2, 40, None, {}),
-        ("open3d", 3, 20, (True, False, False), {"z_upper": "open", "z_lower": "no-slip"}),
+    for name, dim, res, periodic, boundary, method in [
+        ("closed2d", 2, 40, None, {}, "ghost-fluid"),
+        ("open3d", 3, 20, (True, False, False), {"z_upper": "open", "z_lower": "no-slip"},
+         "ghost-fluid"),
+        ("fraction3d", 3, 20, None, {"z_upper": "open"}, "fraction"),
     ]:
         g = Grid((1.0,) * dim, res, periodic=periodic)
         phi = g.new_field("phi")
@@ -238,7 +240,7 @@ MPI_SCRIPT = textwrap.dedent("""
                 c.data[...] *= np.cos(Xf[2] + 0.5 * d)
         u.update_ghosts()
         proj = Projection(g, boundary, rtol=1e-11)
-        stats = proj.project(u, face_coefficients(g, phi, 1000.0, 1.0), 0.01)
+        stats = proj.project(u, face_coefficients(g, phi, 1000.0, 1.0, method), 0.01)
         p = gather(g, proj.pressure)
         vel = [gather(g, c) for c in u.components]
         if g.comm.rank == 0:
@@ -276,7 +278,7 @@ def test_one_and_two_ranks_agree(mpi_script, tmp_path):
             msg = (tmp_path / f"r{n}_fail{rank}.txt").read_text()
             assert "DIVERGED_ITS" in msg and "after 1 iterations" in msg, msg
     assert "closed2d" in out1 and "open3d" in out2
-    for name in ("closed2d", "open3d"):
+    for name in ("closed2d", "open3d", "fraction3d"):
         p1, p2 = (np.load(tmp_path / f"r{n}_{name}_p.npy") for n in (1, 2))
         assert np.abs(p1).max() > 0
         np.testing.assert_allclose(p2, p1, rtol=0, atol=1e-7 * np.abs(p1).max())
