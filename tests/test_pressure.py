@@ -53,7 +53,7 @@ CASES = [
 ]
 
 
-@pytest.mark.parametrize("method", ["ghost-fluid", "harmonic", "heaviside", "fraction"])
+@pytest.mark.parametrize("method", ["ghost-fluid", "harmonic", "heaviside", "fraction", "film"])
 @pytest.mark.parametrize("dim,boundary,periodic", CASES)
 def test_projection_is_divergence_free(dim, boundary, periodic, method):
     g = _grid(dim, periodic=periodic)
@@ -63,7 +63,9 @@ def test_projection_is_divergence_free(dim, boundary, periodic, method):
     scale = u.max_component() / g.h
     div0 = np.abs(Projection(g, boundary).divergence(u)).max()
     assert div0 > 0.1 * scale  # a strongly divergent u*
-    proj = Projection(g, boundary, rtol=1e-10)
+    # 1e-10 left "fraction"'s 3D open box at 1.16e-9 (its air faces beside the water are
+    # intermediate densities); the bound on the divergence below is the same for every rule
+    proj = Projection(g, boundary, rtol=1e-11)
     stats = proj.project(u, beta, DT)
     assert stats["reason"] > 0 and 0 < stats["iterations"] <= 40
     div = np.abs(proj.divergence(u)).max()
@@ -128,8 +130,10 @@ def test_fraction_density_is_the_water_share_of_each_faces_dual_cell():
     phi.update_ghosts()
     sharp = face_coefficients(g, phi, RHO_W, RHO_A, "ghost-fluid")
     frac = face_coefficients(g, phi, RHO_W, RHO_A, "fraction")
-    inner = lambda d: (lambda X: (X[0] > 0) & (X[0] < 1) & (X[1] > 0) & (X[1] < 1))(  # noqa: E731
-        [np.broadcast_to(c, frac[d].shape) for c in g.coordinates(g.faces[d])])
+    def inner(d):  # faces inside the box (not on or beyond its walls)
+        x, y = (np.broadcast_to(c, g.faces[d].array_shape) for c in g.coordinates(g.faces[d])[:2])
+        return (x > 0) & (x < 1) & (y > 0) & (y < 1)
+
     np.testing.assert_allclose(frac[1][inner(1)], sharp[1][inner(1)], rtol=1e-12)
     y = np.broadcast_to(g.coordinates(g.faces[0])[1], frac[0].shape)
     rho = 1.0 / frac[0]
@@ -148,6 +152,32 @@ def test_fraction_density_is_the_water_share_of_each_faces_dual_cell():
     np.testing.assert_allclose(1 / sharp[film], RHO_A, rtol=1e-12)
     np.testing.assert_allclose(1 / frac[film], 0.8 * RHO_W + 0.2 * RHO_A, rtol=1e-12)
     np.testing.assert_allclose(1 / frac[far], RHO_W, rtol=1e-12)
+
+
+def test_film_density_is_the_fraction_in_an_air_film_and_ghost_fluid_elsewhere():
+    """pressure.density = "film": the 0.2 h air film between two water layers gets the
+    fraction rule's 0.8 share; beside a single free surface every face keeps ghost-fluid's
+    density (there the fraction rule gives the air a quarter of water's)."""
+    g = _grid(2, 32)
+    phi = g.new_field("phi")
+    y_cells = g.coordinates(g.cells)[1]
+    film_y = 0.5 + 0.5 * g.h
+    phi.data[...] = 0.1 * g.h - np.abs(y_cells - film_y)
+    phi.update_ghosts()
+    y = np.broadcast_to(g.coordinates(g.faces[0])[1], g.faces[0].array_shape)
+    x = np.broadcast_to(g.coordinates(g.faces[0])[0], g.faces[0].array_shape)
+    film = (x > 0) & (x < 1) & np.isclose(y, film_y)
+    rule = face_coefficients(g, phi, RHO_W, RHO_A, "film")
+    frac = face_coefficients(g, phi, RHO_W, RHO_A, "fraction")
+    np.testing.assert_allclose(1 / rule[0][film], 0.8 * RHO_W + 0.2 * RHO_A, rtol=1e-12)
+    np.testing.assert_array_equal(rule[1], face_coefficients(g, phi, RHO_W, RHO_A)[1])
+    phi.data[...] = y_cells - 0.5 - 0.25 * g.h  # one free surface
+    phi.update_ghosts()
+    for sharp, rule in zip(face_coefficients(g, phi, RHO_W, RHO_A),
+                           face_coefficients(g, phi, RHO_W, RHO_A, "film")):
+        np.testing.assert_array_equal(rule, sharp)
+    frac = face_coefficients(g, phi, RHO_W, RHO_A, "fraction")[0]
+    assert (1 / frac).max() > 200 * RHO_A  # where the fraction rule gives air a share
 
 
 def test_inflow_face_keeps_its_velocity():
@@ -174,7 +204,7 @@ def test_inflow_face_keeps_its_velocity():
 
 
 # (2) hydrostatics -----------------------------------------------------------------------------
-@pytest.mark.parametrize("method", ["ghost-fluid", "harmonic", "heaviside", "fraction"])
+@pytest.mark.parametrize("method", ["ghost-fluid", "harmonic", "heaviside", "fraction", "film"])
 @pytest.mark.parametrize("dim,top", [(2, "free-slip"), (2, "open"), (3, "free-slip"), (3, "open")])
 def test_hydrostatic_pool_stays_at_rest(dim, top, method):
     """Water below 0.6 (vertical = last axis), air above; u* = -dt g on the vertical faces."""

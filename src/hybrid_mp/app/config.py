@@ -86,7 +86,9 @@ def base_schema():
                              "faster than the water beside them) or fraction (the water "
                              "fraction of the face's dual cell, Basilisk's rule: ghost-fluid "
                              "across the interface, a sub-cell air film between water surfaces "
-                             "gets its share of water; interface/phase.py)",
+                             "gets its share of water) or film (ghost-fluid but in air films "
+                             "between two water surfaces, which get fraction's share; "
+                             "interface/phase.py)",
                              choices=FACE_DENSITY_METHODS),
             "div_tol": Param(0.0, "float", "also stop the pressure solve once the RMS over "
                              "the cells of dt * div u (the relative volume change per step) is "

@@ -20,7 +20,20 @@ def water_volume(phi):
     return phi.sum(heaviside_water(phi.owned, phi.grid.h)) * phi.grid.cell_volume
 
 
-METHODS = ("ghost-fluid", "harmonic", "heaviside", "fraction")  # pressure.density: the face rules
+# pressure.density: the face rules
+METHODS = ("ghost-fluid", "harmonic", "heaviside", "fraction", "film")
+
+
+def _rows_beside(a, e):
+    """The values of array `a` one row below and one above along axis e, same shape (rows
+    missing at the block's edge repeat the edge)."""
+    ax, n = 2 - e, a.shape[2 - e]
+    pad = [(0, 0)] * 3
+    pad[ax] = (1, 1)
+    q = np.pad(a, pad, mode="edge")
+    below, above = [slice(None)] * 3, [slice(None)] * 3
+    below[ax], above[ax] = slice(0, n), slice(2, n + 2)
+    return q[tuple(below)], q[tuple(above)]
 
 
 def dual_cell_fraction(grid, a, d):
@@ -38,18 +51,31 @@ def dual_cell_fraction(grid, a, d):
     for e in range(grid.dim):
         if e == d:
             continue
-        ax, n = 2 - e, lo.shape[2 - e]
-        pad = [(0, 0)] * 3
-        pad[ax] = (1, 1)
-        across = []
-        for p in points:
-            q = np.pad(p, pad, mode="edge")
-            for side in (0, 2):  # the neighbour row below and above along e
-                sl = [slice(None)] * 3
-                sl[ax] = slice(side, side + n)
-                across.append(0.75 * p + 0.25 * q[tuple(sl)])
-        points = across
+        points = [0.75 * p + 0.25 * q for p in points for q in _rows_beside(p, e)]
     return sum(np.clip(0.5 - 2.0 * p / grid.h, 0.0, 1.0) for p in points) / len(points)
+
+
+def in_air_film(grid, a, d):
+    """Faces of axis d inside an air film between two water surfaces: both cells air, and
+    along some other axis the face's neighbours on both sides are water (the mean phi of
+    their two cells <= 0), so the air there is less than about a cell thick. A face beside a
+    single free surface (the jet's side) is not in a film."""
+    lo, hi = grid.cells_beside_faces(a, d)
+    mean = 0.5 * (lo + hi)
+    film = np.zeros(mean.shape, dtype=bool)
+    for e in range(grid.dim):
+        if e == d:
+            continue
+        below, above = _rows_beside(mean, e)
+        film |= (below <= 0) & (above <= 0)
+    return film & (lo > 0) & (hi > 0)
+
+
+def _segment_fraction(pl, pr):
+    """Ghost fluid's theta: the water fraction of the segment between the two cell centres."""
+    den = np.abs(pl) + np.abs(pr)
+    wet = np.maximum(-pl, 0.0) + np.maximum(-pr, 0.0)
+    return np.divide(wet, den, out=np.ones_like(den), where=den > 0)
 
 
 def face_coefficients(grid, phi, rho_water, rho_air, method="ghost-fluid"):
@@ -78,6 +104,10 @@ def face_coefficients(grid, phi, rho_water, rho_air, method="ghost-fluid"):
         gets the share of water its dual cell holds, so an air film thinner than a cell
         between two water surfaces moves with them (docs/validation.md, "The pour's jet
         impact"); faces more than half a cell from the interface keep their phase's density.
+    film: ghost-fluid, except on the faces of an air film between two water surfaces
+        (`in_air_film`), which get the fraction rule's share: the film moves with the water
+        around it, and the free surface of a jet keeps the sharp ghost-fluid density (the
+        fraction rule there lets the pour's jet draw extra water through its inflow).
     Faces at the edge of the ghosted block that miss one neighbour cell use the other one.
     """
     if method not in METHODS:
@@ -92,16 +122,16 @@ def face_coefficients(grid, phi, rho_water, rho_air, method="ghost-fluid"):
     for d in range(grid.dim):
         pl, pr = grid.cells_beside_faces(a, d)
         assert pl.shape == grid.faces[d].array_shape, (pl.shape, grid.faces[d].array_shape)
-        if method == "fraction":
+        if method in ("fraction", "film"):
             theta = dual_cell_fraction(grid, a, d)
+            if method == "film":
+                theta = np.where(in_air_film(grid, a, d), theta, _segment_fraction(pl, pr))
             beta = 1.0 / (theta * rho_water + (1.0 - theta) * rho_air)
         elif method == "heaviside":
             hl, hr = heaviside_water(pl, grid.h), heaviside_water(pr, grid.h)
             beta = 1.0 / (rho_air + (rho_water - rho_air) * 0.5 * (hl + hr))
         elif method == "ghost-fluid":
-            den = np.abs(pl) + np.abs(pr)
-            wet = np.maximum(-pl, 0.0) + np.maximum(-pr, 0.0)
-            theta = np.divide(wet, den, out=np.ones_like(den), where=den > 0)
+            theta = _segment_fraction(pl, pr)
             beta = 1.0 / (theta * rho_water + (1.0 - theta) * rho_air)
         else:
             bl = np.where(pl <= 0, 1.0 / rho_water, 1.0 / rho_air)
