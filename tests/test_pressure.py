@@ -53,7 +53,7 @@ CASES = [
 ]
 
 
-@pytest.mark.parametrize("method", ["ghost-fluid", "harmonic", "heaviside"])
+@pytest.mark.parametrize("method", ["ghost-fluid", "harmonic", "heaviside", "fraction", "film"])
 @pytest.mark.parametrize("dim,boundary,periodic", CASES)
 def test_projection_is_divergence_free(dim, boundary, periodic, method):
     g = _grid(dim, periodic=periodic)
@@ -63,7 +63,9 @@ def test_projection_is_divergence_free(dim, boundary, periodic, method):
     scale = u.max_component() / g.h
     div0 = np.abs(Projection(g, boundary).divergence(u)).max()
     assert div0 > 0.1 * scale  # a strongly divergent u*
-    proj = Projection(g, boundary, rtol=1e-10)
+    # 1e-10 left "fraction"'s 3D open box at 1.16e-9 (its air faces beside the water are
+    # intermediate densities); the bound on the divergence below is the same for every rule
+    proj = Projection(g, boundary, rtol=1e-11)
     stats = proj.project(u, beta, DT)
     assert stats["reason"] > 0 and 0 < stats["iterations"] <= 40
     div = np.abs(proj.divergence(u)).max()
@@ -116,6 +118,68 @@ def test_heaviside_density_gives_air_beside_water_a_share_of_its_inertia():
     assert rho > 100 * RHO_A
 
 
+def test_fraction_density_is_the_water_share_of_each_faces_dual_cell():
+    """pressure.density = "fraction": across a plane interface the faces normal to it get
+    ghost-fluid's theta, those along it the water share of their dual cell; an air film 0.2 h
+    thick through a row of cell centres (both cells of its faces air: ghost-fluid gives them
+    air's density) gets the film's 0.8 share of water, exactly; far from it, the phases'."""
+    g = _grid(2, 32)
+    phi = g.new_field("phi")
+    y_cells = g.coordinates(g.cells)[1]
+    phi.data[...] = y_cells - 0.5 - 0.25 * g.h  # cell centres at -0.75 h, +0.25 h, +1.25 h
+    phi.update_ghosts()
+    sharp = face_coefficients(g, phi, RHO_W, RHO_A, "ghost-fluid")
+    frac = face_coefficients(g, phi, RHO_W, RHO_A, "fraction")
+    def inner(d):  # faces inside the box (not on or beyond its walls)
+        x, y = (np.broadcast_to(c, g.faces[d].array_shape) for c in g.coordinates(g.faces[d])[:2])
+        return (x > 0) & (x < 1) & (y > 0) & (y < 1)
+
+    np.testing.assert_allclose(frac[1][inner(1)], sharp[1][inner(1)], rtol=1e-12)
+    y = np.broadcast_to(g.coordinates(g.faces[0])[1], frac[0].shape)
+    rho = 1.0 / frac[0]
+    for distance, share in ((-0.75, 1.0), (0.25, 0.25), (1.25, 0.0)):
+        row = inner(0) & np.isclose(y, 0.5 + (0.25 + distance) * g.h)
+        assert row.any()
+        np.testing.assert_allclose(rho[row], share * RHO_W + (1 - share) * RHO_A, rtol=1e-12)
+    film_y = 0.5 + 0.5 * g.h  # a row of cell centres
+    phi.data[...] = 0.1 * g.h - np.abs(y_cells - film_y)
+    phi.update_ghosts()
+    sharp = face_coefficients(g, phi, RHO_W, RHO_A, "ghost-fluid")[0]
+    frac = face_coefficients(g, phi, RHO_W, RHO_A, "fraction")[0]
+    film = inner(0) & np.isclose(y, film_y)
+    far = inner(0) & (np.abs(y - film_y) > 1.5 * g.h)
+    assert film.any() and far.any()
+    np.testing.assert_allclose(1 / sharp[film], RHO_A, rtol=1e-12)
+    np.testing.assert_allclose(1 / frac[film], 0.8 * RHO_W + 0.2 * RHO_A, rtol=1e-12)
+    np.testing.assert_allclose(1 / frac[far], RHO_W, rtol=1e-12)
+
+
+def test_film_density_is_the_fraction_in_an_air_film_and_ghost_fluid_elsewhere():
+    """pressure.density = "film": the 0.2 h air film between two water layers gets the
+    fraction rule's 0.8 share; beside a single free surface every face keeps ghost-fluid's
+    density (there the fraction rule gives the air a quarter of water's)."""
+    g = _grid(2, 32)
+    phi = g.new_field("phi")
+    y_cells = g.coordinates(g.cells)[1]
+    film_y = 0.5 + 0.5 * g.h
+    phi.data[...] = 0.1 * g.h - np.abs(y_cells - film_y)
+    phi.update_ghosts()
+    y = np.broadcast_to(g.coordinates(g.faces[0])[1], g.faces[0].array_shape)
+    x = np.broadcast_to(g.coordinates(g.faces[0])[0], g.faces[0].array_shape)
+    film = (x > 0) & (x < 1) & np.isclose(y, film_y)
+    rule = face_coefficients(g, phi, RHO_W, RHO_A, "film")
+    frac = face_coefficients(g, phi, RHO_W, RHO_A, "fraction")
+    np.testing.assert_allclose(1 / rule[0][film], 0.8 * RHO_W + 0.2 * RHO_A, rtol=1e-12)
+    np.testing.assert_array_equal(rule[1], face_coefficients(g, phi, RHO_W, RHO_A)[1])
+    phi.data[...] = y_cells - 0.5 - 0.25 * g.h  # one free surface
+    phi.update_ghosts()
+    for sharp, rule in zip(face_coefficients(g, phi, RHO_W, RHO_A),
+                           face_coefficients(g, phi, RHO_W, RHO_A, "film")):
+        np.testing.assert_array_equal(rule, sharp)
+    frac = face_coefficients(g, phi, RHO_W, RHO_A, "fraction")[0]
+    assert (1 / frac).max() > 200 * RHO_A  # where the fraction rule gives air a share
+
+
 def test_inflow_face_keeps_its_velocity():
     g = _grid(2, 48)
     phi = _bubble_phi(g)
@@ -140,7 +204,7 @@ def test_inflow_face_keeps_its_velocity():
 
 
 # (2) hydrostatics -----------------------------------------------------------------------------
-@pytest.mark.parametrize("method", ["ghost-fluid", "harmonic", "heaviside"])
+@pytest.mark.parametrize("method", ["ghost-fluid", "harmonic", "heaviside", "fraction", "film"])
 @pytest.mark.parametrize("dim,top", [(2, "free-slip"), (2, "open"), (3, "free-slip"), (3, "open")])
 def test_hydrostatic_pool_stays_at_rest(dim, top, method):
     """Water below 0.6 (vertical = last axis), air above; u* = -dt g on the vertical faces."""
@@ -186,9 +250,11 @@ MPI_SCRIPT = textwrap.dedent("""
             a[sl] = v
         return a
 
-    for name, dim, res, periodic, boundary in [
-        ("closed2d", 2, 40, None, {}),
-        ("open3d", 3, 20, (True, False, False), {"z_upper": "open", "z_lower": "no-slip"}),
+    for name, dim, res, periodic, boundary, method in [
+        ("closed2d", 2, 40, None, {}, "ghost-fluid"),
+        ("open3d", 3, 20, (True, False, False), {"z_upper": "open", "z_lower": "no-slip"},
+         "ghost-fluid"),
+        ("fraction3d", 3, 20, None, {"z_upper": "open"}, "fraction"),
     ]:
         g = Grid((1.0,) * dim, res, periodic=periodic)
         phi = g.new_field("phi")
@@ -204,7 +270,7 @@ MPI_SCRIPT = textwrap.dedent("""
                 c.data[...] *= np.cos(Xf[2] + 0.5 * d)
         u.update_ghosts()
         proj = Projection(g, boundary, rtol=1e-11)
-        stats = proj.project(u, face_coefficients(g, phi, 1000.0, 1.0), 0.01)
+        stats = proj.project(u, face_coefficients(g, phi, 1000.0, 1.0, method), 0.01)
         p = gather(g, proj.pressure)
         vel = [gather(g, c) for c in u.components]
         if g.comm.rank == 0:
@@ -242,7 +308,7 @@ def test_one_and_two_ranks_agree(mpi_script, tmp_path):
             msg = (tmp_path / f"r{n}_fail{rank}.txt").read_text()
             assert "DIVERGED_ITS" in msg and "after 1 iterations" in msg, msg
     assert "closed2d" in out1 and "open3d" in out2
-    for name in ("closed2d", "open3d"):
+    for name in ("closed2d", "open3d", "fraction3d"):
         p1, p2 = (np.load(tmp_path / f"r{n}_{name}_p.npy") for n in (1, 2))
         assert np.abs(p1).max() > 0
         np.testing.assert_allclose(p2, p1, rtol=0, atol=1e-7 * np.abs(p1).max())
