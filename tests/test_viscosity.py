@@ -162,15 +162,19 @@ OPERATOR_CASES = {
 
 
 def assembled_operator_error(case):
-    """max |A x - matrix-free (R - dt S) x| / max |A x| for a random x, random mu and rho."""
+    """max |A x - matrix-free (R - dt S) x| / max |A x| for a random x, random mu and rho;
+    the matrix is assembled twice, first for other values (a step's values overwrite the
+    last step's in the matrix's own arrays)."""
     size, res, periodic, boundary, prescribed = OPERATOR_CASES[case]
     g = Grid(size, res, periodic=periodic)
     rng = np.random.default_rng(3 + g.comm.rank)
-    mu = rng.uniform(1.0, 10.0, g.cells.array_shape)
-    inv_rho = [1.0 / rng.uniform(100.0, 1000.0, g.faces[d].array_shape) for d in range(g.dim)]
-    dt = 5.0 * explicit_limit(g.h, g.dim, 0.1)
     visc = Viscosity(g, boundary, prescribed, scheme="implicit")
-    visc._assemble(mu, inv_rho, dt)
+    for _ in range(2):
+        mu = rng.uniform(1.0, 10.0, g.cells.array_shape)
+        inv_rho = [1.0 / rng.uniform(100.0, 1000.0, g.faces[d].array_shape)
+                   for d in range(g.dim)]
+        dt = rng.uniform(1.0, 5.0) * explicit_limit(g.h, g.dim, 0.1)
+        visc._assemble(mu, inv_rho, dt)
     x, y = visc.A.createVecs()
     x.getArray()[...] = rng.standard_normal(x.getLocalSize())
     visc.A.mult(x, y)
@@ -192,6 +196,18 @@ def test_assembled_matrix_is_the_matrix_free_operator(case):
     err = assembled_operator_error(case)
     print(f"{case}: max |A x - (R - dt S) x| / max |A x| = {err:.2e}")
     assert err < 1e-14
+
+
+def test_assembled_matrix_without_reaching_petscs_arrays(monkeypatch):
+    """Where libpetsc's arrays cannot be reached the values go through setValuesCSR: the
+    same operator."""
+    from hybrid_mp.core import aij
+
+    monkeypatch.setattr(aij, "_LIB", [None])
+    for case in sorted(OPERATOR_CASES):
+        err = assembled_operator_error(case)
+        print(f"{case} (setValuesCSR): {err:.2e}")
+        assert err < 1e-14
 
 
 OPERATOR_SCRIPT = textwrap.dedent("""

@@ -31,6 +31,7 @@ import time
 
 import numpy as np
 
+from hybrid_mp.core.aij import AIJValues
 from hybrid_mp.core.profiling import log_event
 from hybrid_mp.errors import SolverError, UsageError
 from hybrid_mp.kernels.stress import add_viscous_stress, stress_rows
@@ -93,13 +94,9 @@ class Viscosity:
             lay = g.faces[d]
             o, m = lay.owned_offset, lay.own_shape
             self.own.append((o[0], o[0] + m[0], o[1], o[1] + m[1], o[2], o[2] + m[2]))
-        # CSR buffers of the local rows (at most 15 entries a row in 3D, 9 in 2D)
-        width = 3 + 6 * (g.dim - 1)
-        self.indptr = np.zeros(n + 1, dtype=PETSc.IntType)
-        self.cols = np.zeros(width * n, dtype=PETSc.IntType)
-        self.vals = np.zeros(width * n)
         self.scratch = (np.zeros(16, dtype=np.int64), np.zeros(16))
         self.A = None  # made by the first _assemble (its pattern is the grid's)
+        self.csr = None  # (indptr, cols, vals): only where AIJValues is not available
         ksp = self.ksp = PETSc.KSP().create(comm=g.comm)
         ksp.setOptionsPrefix(self.prefix)
         opts = PETSc.Options()
@@ -136,24 +133,47 @@ class Viscosity:
             out.append(np.zeros((1, 1, 1), dtype=np.int64))
         return out
 
-    def _assemble(self, mu, inv_rho, dt):
-        """R - dt S as a PETSc AIJ matrix: the rows from the stencil kernel, set as one CSR."""
-        PETSc = petsc()
+    def _rows(self, mu, inv_rho, dt, indptr, cols, vd, vo, split=True):
+        """One sweep of `stress_rows` over the components: the pattern into (indptr, cols)
+        and/or the values into (vd, vo) (see there; empty arrays are not written), split
+        into the diagonal and off-diagonal blocks, or all into vd in CSR order."""
         g = self.grid
         row0 = self.x.getOwnershipRange()[0]
-        p = 0
+        c0, c1 = self.x.getOwnershipRange() if split else (-(1 << 62), 1 << 62)
+        pos = np.zeros(3, dtype=np.int64)
         for d in range(g.dim):
-            p = stress_rows(d, *self.codes, mu, inv_rho[d], self.own[d], self.rest[d], g.dim,
-                            dt / g.h**2, row0 + self.offsets[d], self.offsets[d], p,
-                            self.indptr, self.cols, self.vals, *self.scratch)
-        csr = (self.indptr, self.cols[:p], self.vals[:p])
+            stress_rows(d, *self.codes, mu, inv_rho[d], self.own[d], self.rest[d], g.dim,
+                        dt / g.h**2, row0 + self.offsets[d], self.offsets[d], pos, indptr,
+                        cols, vd, vo, c0, c1, *self.scratch)
+        return pos
+
+    def _assemble(self, mu, inv_rho, dt):
+        """R - dt S as a PETSc AIJ matrix: its values written by the stencil kernel straight
+        into the matrix's arrays (`core.aij`); the matrix and its pattern are made on the
+        first call from a CSR of columns that is then dropped. Where PETSc's arrays cannot be
+        reached the values go through a CSR of the caller's and `setValuesCSR`."""
+        PETSc = petsc()
+        none_i, none_f = np.zeros(0, dtype=PETSc.IntType), np.zeros(0)
         if self.A is None:
             n = self.x.getLocalSize()
-            self.A = PETSc.Mat().createAIJWithArrays([(n, PETSc.DECIDE), (n, PETSc.DECIDE)],
-                                                     csr, comm=g.comm)
+            width = 3 + 6 * (self.grid.dim - 1)  # entries a row at most (15 in 3D, 9 in 2D)
+            indptr = np.zeros(n + 1, dtype=PETSc.IntType)
+            cols = np.zeros(width * n, dtype=PETSc.IntType)
+            p, nd, _ = self._rows(mu, inv_rho, dt, indptr, cols, none_f, none_f)
+            self.A = PETSc.Mat().createAIJ([(n, PETSc.DECIDE), (n, PETSc.DECIDE)],
+                                           csr=(indptr, cols[:p]), comm=self.grid.comm)
             self.A.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
+            self.values = AIJValues(self.A, int(nd))
+            if not self.values.available:
+                self.csr = (indptr, cols[:p].copy(), np.zeros(p))
+            del indptr, cols
+        if self.csr is None:
+            with self.values as (vd, vo):
+                self._rows(mu, inv_rho, dt, none_i, none_i, vd, vo)
         else:
-            self.A.setValuesCSR(*csr)
+            indptr, cols, vals = self.csr
+            self._rows(mu, inv_rho, dt, none_i, none_i, vals, none_f, split=False)
+            self.A.setValuesCSR(indptr, cols, vals)
         self.A.assemble()
 
     def _split(self, vec, readonly=False):

@@ -60,8 +60,8 @@ def _push(ce, cv, n, code, coef):
 
 
 @kernel
-def stress_rows(d, eu, ev, ew, mu, inv_rho, own, rest, dim, c, row0, r0, p0, indptr, cols,
-                vals, ce, cv):
+def stress_rows(d, eu, ev, ew, mu, inv_rho, own, rest, dim, c, row0, r0, pos, indptr, cols,
+                vd, vo, c0, c1, ce, cv):
     """The rows of R - c S (S the stress of `add_viscous_stress`, R = diag(rho)) for the owned
     faces of component d, in CSR, for the implicit step's matrix.
 
@@ -69,31 +69,39 @@ def stress_rows(d, eu, ev, ew, mu, inv_rho, own, rest, dim, c, row0, r0, p0, ind
     point stands for (a wall mirror's sign included), 0 where the unknown is held at zero
     (fixed faces); mu: ghosted cell array; inv_rho: ghosted face array of component d. own /
     rest: the owned and the interior (i0, i1, j0, j1, k0, k1) bounds; row0: the global row of
-    the first owned face, r0 its local row, p0 the first free CSR slot; ce, cv: scratch of 16
-    (int64, float). Owned faces in C order (z, y, x) are the rows r0, r0 + 1, ...; a fixed
-    face's row is rho (its unknown decouples). Per row the entries are sorted by column and
-    duplicates (a mirror of a neighbour that is in the stencil too) merged, so the pattern
-    depends on the grid only; they are pushed in the order of a rank's numbering (component,
-    then z, y, x), so the sort only moves entries from other ranks and mirrors. Returns the
-    next free slot; writes indptr[r0 + 1:], cols and vals from p0."""
+    the first owned face, r0 its local row; ce, cv: scratch of 16 (int64, float). Owned faces
+    in C order (z, y, x) are the rows r0, r0 + 1, ...; a fixed face's row is rho (its unknown
+    decouples). Per row the entries are sorted by column and duplicates (a mirror of a
+    neighbour that is in the stencil too) merged, so the pattern depends on the grid only;
+    they are pushed in the order of a rank's numbering (component, then z, y, x), so the sort
+    only moves entries from other ranks and mirrors.
+    pos = [CSR slot, diagonal-block slot, off-diagonal slot], the next free ones, advanced
+    here. The pattern (when cols is not empty): indptr[r0 + 1:] and cols from pos[0]. The
+    values (when vd is not empty): an entry whose column is in [c0, c1) (this rank's) goes to
+    vd, the others to vo, each in order: the value arrays of PETSc's diagonal and
+    off-diagonal blocks (`core.aij`)."""
     comps = (eu, ev, ew)
     E = comps[d]
     st = ((1, 0, 0), (0, 1, 0), (0, 0, 1))  # unit offsets (x, y, z) per axis
     dx, dy, dz = st[d]
     oi0, oi1, oj0, oj1, ok0, ok1 = own
     i0, i1, j0, j1, k0, k1 = rest
-    r, p = r0, p0
+    pattern, values = cols.size > 0, vd.size > 0
+    r, p, pd, po = r0, pos[0], pos[1], pos[2]
     for k in range(ok0, ok1):
         for j in range(oj0, oj1):
             for i in range(oi0, oi1):
                 row = row0 + r - r0
                 rho = 1.0 / inv_rho[k, j, i]
                 if not (i0 <= i < i1 and j0 <= j < j1 and k0 <= k < k1):
-                    cols[p] = row
-                    vals[p] = rho
+                    if pattern:
+                        cols[p] = row
+                        indptr[r + 1] = p + 1
+                    if values:
+                        vd[pd] = rho
                     p += 1
+                    pd += 1
                     r += 1
-                    indptr[r] = p
                     continue
                 m0, mm = mu[k, j, i], mu[k - dz, j - dy, i - dx]
                 # edge viscosities below / above along each axis a != d; the normal stress
@@ -149,15 +157,27 @@ def stress_rows(d, eu, ev, ew, mu, inv_rho, own, rest, dim, c, row0, r0, p0, ind
                         ce[t + 1], cv[t + 1] = ce[t], cv[t]
                         t -= 1
                     ce[t + 1], cv[t + 1] = e, v
-                q = p
-                for s in range(n):
-                    if s > 0 and ce[s] == ce[s - 1]:
-                        vals[q - 1] -= c * cv[s]
+                # merge equal columns; each entry's value to its block
+                s = 0
+                while s < n:
+                    col = ce[s]
+                    val = -c * cv[s] + (rho if col == row else 0.0)  # the order of before
+                    s += 1
+                    while s < n and ce[s] == col:
+                        val -= c * cv[s]
+                        s += 1
+                    if pattern:
+                        cols[p] = col
+                    p += 1
+                    if c0 <= col < c1:
+                        if values:
+                            vd[pd] = val
+                        pd += 1
                     else:
-                        cols[q] = ce[s]
-                        vals[q] = -c * cv[s] + (rho if ce[s] == row else 0.0)
-                        q += 1
-                p = q
+                        if values:
+                            vo[po] = val
+                        po += 1
                 r += 1
-                indptr[r] = p
-    return p
+                if pattern:
+                    indptr[r] = p
+    pos[0], pos[1], pos[2] = p, pd, po
