@@ -84,8 +84,13 @@ class Viscosity:
         self.sizes = [int(np.prod(g.faces[d].own_shape)) for d in range(g.dim)]
         n = sum(self.sizes)
         self.offsets = np.cumsum([0] + self.sizes)
-        self.ones = [np.ones(g.faces[d].array_shape) for d in range(g.dim)]
-        self.out = [np.zeros(g.faces[d].array_shape) for d in range(g.dim)]
+        # the right-hand side's unit weights and its result per component: views of one
+        # buffer each (the components are done one after the other)
+        shapes = [g.faces[d].array_shape for d in range(g.dim)]
+        size = max(int(np.prod(sh)) for sh in shapes)
+        ones, out = np.ones(size), np.zeros(size)
+        self.ones = [ones[:int(np.prod(sh))].reshape(sh) for sh in shapes]
+        self.out = [out[:int(np.prod(sh))].reshape(sh) for sh in shapes]
         self.x = PETSc.Vec().createMPI((n, PETSc.DECIDE), comm=g.comm)
         self.b = self.x.duplicate()
         self.codes = self._ghost_codes(g, boundary, prescribed, self.x.getOwnershipRange()[0])
