@@ -235,4 +235,5 @@ def test_a_wrapper_one_rank_frees_late_does_not_hang_the_exit(mpi_script):
     rank 0 in MPI_Comm_dup (measured: killed by a 60 s timeout; the same wait kept a 2-rank
     pour of 2 steps from exiting)."""
     out = mpi_script(LATE_WRAPPER)(nprocs=2, timeout=120)
-    assert sorted(out.split("\n")[:2]) == ["rank 0 released", "rank 1 released"], out
+    # the two ranks' lines may interleave in mpirun's merged stdout: count, not split
+    assert (out.count("rank 0 released"), out.count("rank 1 released")) == (1, 1), out
