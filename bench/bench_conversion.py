@@ -18,6 +18,21 @@ ghosted block, find_clusters searched ghosts every round) also times find_cluste
 find_pockets as particles/clusters.py and interface/pockets.py were at REV (`git show`, with
 the kernels of REV), on the same input in the same invocation, checks that both give the same
 labels and tables, and prints the ratios.
+
+    python bench/bench_conversion.py --transfers [--clusters 40] [--small 30]
+                                     [--before-transfers REV]
+    mpirun -n 2 python bench/bench_conversion.py --transfers
+
+The conversions themselves, on a `--leaf`^3 box of water below z = 0.6: `--clusters` clusters
+of 30 bubbles (0.3-0.8 cells, 2.5 cells across, 1.2 cells spread) in the water, written with
+eq. 14 the way the stage does (forbidden near the open air, kept if within 1%):
+`transfer.write_clusters` (all at once) against REV's one `bubbles_to_phi` per cluster, each
+on the previous result; and `--small` pockets of radius 0.6-0.9 cells turned into bubbles: the
+stage's `_pockets_to_bubbles` (one list of cells for all) against REV's loop (per pocket: its
+`_pocket_cells`, `pocket_to_bubbles`, two smeared air volumes of the whole block). REV
+(default a97d9ed: main before the batched transfers) is read with `git show`. Prints both
+times (MPI max, best of --reps after a warm-up) and whether phi, the written clusters, the
+bubbles and their radii agree (tests/test_conversion.py counts eq. 14's reductions).
 """
 
 import argparse
@@ -37,8 +52,14 @@ def main():
     p.add_argument("--before", default="0c0ef93")
     p.add_argument("--phi", help="a checkpoint: label its phi_leaf (or phi) instead")
     p.add_argument("--open", default="y_upper", help="the open face with --phi")
+    p.add_argument("--transfers", action="store_true", help="time the conversions instead")
+    p.add_argument("--clusters", type=int, default=40)
+    p.add_argument("--small", type=int, default=30)
+    p.add_argument("--before-transfers", default="a97d9ed")
     args, rest = p.parse_known_args()
     init_petsc(rest)
+    if args.transfers:
+        return transfers(args)
     from mpi4py import MPI
 
     from hybrid_mp.core.grid import Grid
@@ -138,6 +159,131 @@ def main():
             print(f"  at {args.before}: {t_po0:.4f} s wall, {c_po0:.4f} s process = "
                   f"{t_po0 / t_po:.2f} x / {c_po0 / c_po:.2f} x now (same labels and table: "
                   f"{bool(same_po)})")
+
+
+def _best(comm, reps, fn, fresh):
+    """(wall s, process s, result) of fn(fresh()): the best of reps calls after a warm-up, the
+    max over the ranks each; fresh() makes the input (not timed)."""
+    from mpi4py import MPI
+
+    fn(fresh())
+    wall, cpu = [], []
+    for _ in range(reps):
+        x = fresh()
+        comm.Barrier()
+        t, c = time.perf_counter(), time.process_time()
+        out = fn(x)
+        wall.append(comm.allreduce(time.perf_counter() - t, op=MPI.MAX))
+        cpu.append(comm.allreduce(time.process_time() - c, op=MPI.MAX))
+    return min(wall), min(cpu), out
+
+
+def transfers(args):
+    """The --transfers benchmark (module docstring)."""
+    from types import SimpleNamespace
+
+    from mpi4py import MPI
+
+    from hybrid_mp.conversion import stage as S
+    from hybrid_mp.conversion.transfer import bubble_air, write_clusters
+    from hybrid_mp.core.grid import Grid
+    from hybrid_mp.interface.phase import HALF_WIDTH
+    from hybrid_mp.interface.pockets import _global_index, find_pockets
+
+    rev = args.before_transfers
+    old_t = _module_at(rev, "src/hybrid_mp/conversion/transfer.py",
+                       kernels="src/hybrid_mp/kernels/conversion.py")
+    old_s = _module_at(rev, "src/hybrid_mp/conversion/stage.py",
+                       kernels="src/hybrid_mp/kernels/conversion.py")
+    grid = Grid([1.0, 1.0, 1.0], args.leaf)
+    comm, h = grid.comm, grid.h
+    rng = np.random.default_rng(2)
+    owned, origin = grid.cells.owned, grid.local_origin(grid.cells)
+    X, Y, Z = grid.coordinates(grid.cells)
+    phi = grid.new_field("phi")
+    phi.data[...] = Z - 0.6
+    small_c = rng.uniform([0.05, 0.05, 0.05], [0.95, 0.95, 0.5], (args.small, 3))
+    small_r = h * rng.uniform(0.6, 0.9, args.small)
+    for c, r in zip(small_c, small_r):
+        phi.data[...] = np.maximum(phi.data, r - np.sqrt((X - c[0]) ** 2 + (Y - c[1]) ** 2
+                                                        + (Z - c[2]) ** 2))
+    phi.update_ghosts()
+    # eq. 14: clusters of 30 bubbles 2.5 cells across, the stage's forbid and keep
+    groups = []
+    for c in rng.uniform([0.05, 0.05, 0.05], [0.95, 0.95, 0.52], (args.clusters, 3)):
+        pos = c + rng.normal(0.0, 1.2 * h, (30, 3))
+        radii = h * rng.uniform(0.3, 0.8, 30)
+        groups.append((pos, radii, 3.0 * radii))
+    forbid = np.zeros(phi.data.shape, dtype=bool)
+    forbid[owned] = phi.owned > -HALF_WIDTH * h  # as near the open air
+
+    def new_eq14(work):
+        return work, write_clusters(work, owned, origin, h, 3, groups, comm, forbid=forbid,
+                                    keep=S.KEEP)[2]
+
+    def old_eq14(work):
+        done = []
+        for pos, radii, support in groups:
+            new, _, got = old_t.bubbles_to_phi(work, owned, origin, h, 3, pos, radii, support,
+                                               comm, forbid=forbid)
+            target = float(bubble_air(radii, 3).sum())
+            done.append(abs(got - target) <= S.KEEP * target)
+            if done[-1]:
+                work = new
+        return work, np.array(done)
+
+    t_new, c_new, (phi_new, ok_new) = _best(comm, args.reps, new_eq14, lambda: phi.data.copy())
+    t_old, c_old, (phi_old, ok_old) = _best(comm, args.reps, old_eq14, lambda: phi.data.copy())
+    same_eq14 = comm.allreduce(int(np.array_equal(phi_new, phi_old)
+                                   and np.array_equal(ok_new, ok_old)), op=MPI.MIN)
+    # pockets -> bubbles
+    found = find_pockets(phi, ("z_upper",))
+    small = found.table
+    labels = found.labels
+    leaf = SimpleNamespace(n=grid.n, origin=grid.origin, cells=grid.cells)
+    me = SimpleNamespace(dim=3, h=h, iface=SimpleNamespace(phi_leaf=phi), leaf=leaf, grid=grid,
+                         r_max_cells=0.8)
+    nothing = {"label": np.empty(0, np.int64)}
+
+    def new_pockets(work):
+        pos, rad, air, cells = S.Conversion._pockets_to_bubbles(me, work, labels, small,
+                                                                nothing, np.empty(0))
+        return work.block()[owned].copy(), pos, rad
+
+    def old_pockets(work):
+        index = _global_index(grid, grid.cells)[0][owned]
+        centres = grid.coordinates(grid.cells, ghosted=False)
+        out_pos, out_rad = [np.zeros((0, 3))], [np.zeros(0)]
+        for row in small:  # REV's stage._convert, step 3
+            mine = old_s.Conversion._pocket_cells(me, labels, row["label"], work[owned])
+            pos, rad, water = old_t.pocket_to_bubbles(work[owned], mine, 1, centres, index, h, 3,
+                                                      row["volume"], 0.8 * h, comm)
+            gone = comm.allreduce(old_t.air_volume(work[owned], h, 3)
+                                  - old_t.air_volume(water, h, 3))
+            out_pos.append(pos)
+            out_rad.append(np.full(len(rad), float(old_t.bubble_radius(gone / len(rad), 3))))
+            work[owned] = water
+        return work[owned].copy(), np.concatenate(out_pos), np.concatenate(out_rad)
+
+    tp_new, cp_new, (w_new, p_new, r_new) = _best(comm, args.reps, new_pockets,
+                                                  lambda: S._Work(phi, owned))
+    tp_old, cp_old, (w_old, p_old, r_old) = _best(comm, args.reps, old_pockets,
+                                                  lambda: phi.data.copy())
+    same_cells = comm.allreduce(int(np.array_equal(w_new, w_old)), op=MPI.MIN)
+    same_pos = np.array_equal(p_new, p_old)
+    radius_diff = float(np.max(np.abs(r_new / r_old - 1.0))) if len(r_old) else 0.0
+    if comm.rank == 0:
+        print(f"ranks {comm.size}; {args.leaf}^3 leaf box, water below z = 0.6; before = {rev}")
+        print(f"eq. 14, {args.clusters} clusters of 30 bubbles ({int(ok_new.sum())} written): "
+              f"write_clusters {t_new:.4f} s wall, {c_new:.4f} s process; at {rev} (one "
+              f"bubbles_to_phi per cluster): {t_old:.4f} s wall, {c_old:.4f} s process = "
+              f"{t_old / t_new:.2f} x / {c_old / c_new:.2f} x now (phi and the written "
+              f"clusters identical: {bool(same_eq14)})")
+        print(f"pockets -> bubbles, {len(small)} pockets of radius 0.6-0.9 cells ({len(p_new)} "
+              f"bubbles): now {tp_new:.4f} s wall, {cp_new:.4f} s process; at {rev} (per "
+              f"pocket): {tp_old:.4f} s wall, {cp_old:.4f} s process = {tp_old / tp_new:.2f} x "
+              f"/ {cp_old / cp_new:.2f} x now (water cells identical: {bool(same_cells)}, "
+              f"bubble positions identical: {same_pos}, radii within {radius_diff:.1e})")
 
 
 def _module_at(rev, path, kernels="src/hybrid_mp/kernels/clusters.py"):

@@ -12,6 +12,7 @@ from hybrid_mp.conversion.transfer import (
     bubble_air,
     bubbles_to_phi,
     pocket_to_bubbles,
+    write_clusters,
 )
 
 N = 32
@@ -116,6 +117,120 @@ def test_pocket_to_bubbles_and_back_within_2_percent(dim):
     assert len(back) == 1
     assert abs(back[0]["volume"] / row["volume"] - 1.0) < 0.02, (back[0]["volume"], row["volume"])
     assert np.linalg.norm(back[0]["centre"][:dim] - centre[:dim]) < H
+
+
+class _CountingComm:
+    """A stand-in for a 2-rank communicator whose other rank holds nothing: sums and maxima
+    are this rank's own, and it counts the reductions."""
+
+    size = 2
+
+    def __init__(self):
+        self.calls = 0
+
+    def allreduce(self, value, op=None):
+        self.calls += 1
+        return value
+
+    def Allreduce(self, send, recv=None, op=None):
+        self.calls += 1
+        if recv is not None and not isinstance(send, type(recv)):  # IN_PLACE: nothing to do
+            return
+        if recv is not None:
+            recv[...] = send
+
+
+def test_clusters_written_together_equal_one_by_one_with_fewer_reductions():
+    """write_clusters with seven clusters (two of them overlapping an earlier one, one
+    reaching a forbidden cell) gives phi bit for bit
+    as bubbles_to_phi one after the other in the same order (each on the previous result,
+    skipping those that fail keep or forbid), and its reductions do not grow with the number
+    of clusters: one per bisection iteration of the slowest cluster of each round, plus two."""
+    grid, phi = block(3)
+    owned, origin = grid.cells.owned, grid.local_origin(grid.cells)
+    # A, A' (overlapping A), B, C, D, D' (overlapping D), E (under the surface)
+    centres = [(0.2, 0.2, 0.3), (0.23, 0.21, 0.31), (0.8, 0.25, 0.35), (0.25, 0.8, 0.3),
+               (0.8, 0.8, 0.3), (0.78, 0.82, 0.32), (0.5, 0.5, 0.86)]
+    groups = []
+    for i, c in enumerate(centres):
+        pos, radii = cluster(3, np.array(c), count=30, seed=10 + i, spread=2.5)
+        groups.append((pos, radii, 3.0 * radii))
+    forbid = np.zeros(phi.data.shape, dtype=bool)
+    forbid[owned] = phi.owned > -1.5 * H  # the surface's band: the last cluster reaches it
+    comm = _CountingComm()
+    together = phi.data.copy()
+    c, added, written, cells = write_clusters(together, owned, origin, H, 3, groups, comm,
+                                              forbid=forbid, keep=0.01)
+    one = phi.data.copy()
+    calls = []
+    for j, (pos, radii, support) in enumerate(groups):
+        counter = _CountingComm()
+        new, c1, a1 = bubbles_to_phi(one, owned, origin, H, 3, pos, radii, support, counter,
+                                     forbid=forbid)
+        calls.append(counter.calls)
+        target = bubble_air(radii, 3).sum()
+        np.testing.assert_equal((c[j], added[j]), (c1, a1))
+        if abs(a1 - target) <= 0.01 * target:
+            one = new
+            assert written[j]
+        else:
+            assert not written[j]
+    assert math.isnan(c[-1]) and not written[-1]  # the one at the surface
+    assert written[:-1].sum() >= 4
+    np.testing.assert_array_equal(together, one)
+    moved = np.flatnonzero((together[owned] != phi.owned).reshape(-1))
+    np.testing.assert_array_equal(np.unique(cells), moved)
+    # rounds: {0, 2, 3, 5, 6} together, then {1, 4} (each overlaps an earlier one)
+    rounds = [[0, 2, 3, 5, 6], [1, 4]]
+    expected = sum(max(calls[j] for j in r) for r in rounds)
+    print(f"reductions: together {comm.calls}, one by one {sum(calls)} ({calls})")
+    assert comm.calls <= expected, (comm.calls, expected)
+    assert comm.calls < 0.5 * sum(calls)
+
+
+def test_pockets_turned_together_equal_one_by_one():
+    """The stage's pockets -> bubbles for several small pockets at once (conversion.stage:
+    _pocket_cells + transfer.pockets_to_bubbles) equals one pocket after the other (each
+    pocket's cells plus the band water cells one face step beyond them that an earlier pocket
+    has not taken, then pocket_to_bubbles): the same bubbles and the same water cells."""
+    from hybrid_mp.conversion.stage import _dilate, _pocket_cells
+    from hybrid_mp.conversion.transfer import pockets_to_bubbles
+    from hybrid_mp.interface.phase import HALF_WIDTH
+    from hybrid_mp.interface.pockets import WATER, _global_index
+
+    grid, phi = block(3)
+    X, Y, Z = grid.coordinates(grid.cells)
+    for c, r in [((0.3, 0.3, 0.4), 1.1 * H), ((0.3 + 3.0 * H, 0.3, 0.4), 0.9 * H),
+                 ((0.6, 0.5, 0.3), 1.3 * H), ((0.7, 0.7, 0.5), 0.8 * H)]:
+        d = np.sqrt((X - c[0]) ** 2 + (Y - c[1]) ** 2 + (Z - c[2]) ** 2)
+        phi.data[...] = np.maximum(phi.data, r - d)
+    phi.update_ghosts()
+    found = pockets_of(phi)
+    small = found.table
+    assert len(small) == 4
+    labels, own = found.labels, phi.owned
+    index = _global_index(grid, grid.cells)[0][grid.cells.owned]
+    Xo, Yo, Zo = grid.coordinates(grid.cells, ghosted=False)
+    work = own.copy()
+    one_pos, one_water = [], np.zeros(own.shape, dtype=bool)
+    for row in small:
+        region = labels == row["label"]
+        region |= _dilate(region, 3) & (labels == WATER) & (work > -HALF_WIDTH * H)
+        pos, _, work = pocket_to_bubbles(work, region.astype(np.int64), 1, (Xo, Yo, Zo), index,
+                                         H, 3, row["volume"], 0.8 * H)
+        one_pos.append(pos)
+        one_water |= region
+    cells, owner = _pocket_cells(labels, own, small["label"], 3, H)
+    assert len(np.unique(cells)) == len(cells)
+    flat = lambda a: np.broadcast_to(a, own.shape).reshape(-1)[cells]  # noqa: E731
+    xyz = np.stack([flat(Xo), flat(Yo), flat(Zo)], axis=1)
+    pos, which, gone = pockets_to_bubbles(own.reshape(-1)[cells], owner, flat(index), xyz,
+                                          small["volume"], H, 3, 0.8 * H)
+    np.testing.assert_array_equal(pos, np.concatenate(one_pos))
+    np.testing.assert_array_equal(np.sort(cells), np.flatnonzero(one_water.reshape(-1)))
+    assert np.all(np.diff(which) >= 0) and len(np.unique(which)) == 4
+    lost = air_volume(own, H, 3) - air_volume(work, H, 3)  # what one by one took
+    np.testing.assert_allclose(gone.sum(), lost, rtol=1e-12)
 
 
 # -- on several ranks: `python tests/test_conversion.py OUT.npz` under mpirun --------------------

@@ -9,15 +9,17 @@ Runs after the bubble stage, before the flow (conversion.enabled; needs bubbles.
    over "burst_bubbles", put by `Bubbles._burst`): in a pocket they are ABSORBED (their air is
    written into that pocket with eq. 14), elsewhere they BURST at the surface;
 3. level set -> SPH: every pocket whose equivalent diameter is below `conversion.to_bubbles`
-   leaf cells becomes bubbles (`transfer.pocket_to_bubbles`); its cells, and the water cells
-   of the smeared band one face step beyond the labels (which still hold some air in the
-   smeared measure), become water, and the bubbles hold exactly the air that took from the
-   level set (plus that of any bubble absorbed into the pocket this step);
+   leaf cells becomes bubbles (`transfer.pockets_to_bubbles`, all such pockets from one list
+   of their cells); its cells, and the water cells of the smeared band one face step beyond
+   the labels (which still hold some air in the smeared measure), become water, and the
+   bubbles hold exactly the air that took from the level set (plus that of any bubble
+   absorbed into the pocket this step);
 4. SPH -> level set: every bubble cluster (`particles.clusters.find_clusters`, bubbles joined
    when within the SPH support, bubbles.support radii) whose equivalent diameter reaches
    `conversion.to_levelset` leaf cells is written into phi_leaf with eq. 14
-   (`transfer.bubbles_to_phi`: the iso-value bisected so the air added equals the cluster's
-   air) and its bubbles are removed. A cluster stays SPH this step (`refused`) when its
+   (`transfer.write_clusters`: each cluster's iso-value bisected so the air added equals the
+   cluster's air, all clusters in one call, one allreduce per iteration for all) and its
+   bubbles are removed. A cluster stays SPH this step (`refused`) when its
    kernel supports reach a cell of the open air or of its smeared band (pocket label OPEN):
    there eq. 14 turns the thin water between the cluster and the atmosphere into air and the
    new air joins the open air, which at the jet's foot of the 32^3 pour made 13 m/s air jets
@@ -38,6 +40,10 @@ Runs after the bubble stage, before the flow (conversion.enabled; needs bubbles.
    of grid and bubbles together is unchanged (tests/test_conversion_stage.py). The water that a
    conversion turns into air (and back) carries no momentum of its own in this account: the
    grid saw water where the sub-grid bubbles were.
+
+A search step with nothing to convert (no small pocket, no absorbed bubble, no cluster
+above to_levelset) labels and counts only: no copy of phi, no pass over the whole block
+beyond the labelling and the cells' classes.
 
 Between those steps the stage only counts: every bubble the bubble stage removed in air
 bursts (with every > 1 a bubble that enters a pocket between two searches counts as burst, and
@@ -93,16 +99,16 @@ import math
 import numpy as np
 
 from hybrid_mp.conversion.transfer import (
-    air_volume,
     bubble_air,
     bubble_radius,
-    bubbles_to_phi,
-    pocket_to_bubbles,
+    pockets_to_bubbles,
+    write_clusters,
 )
 from hybrid_mp.core.grid import FACES
+from hybrid_mp.core.profiling import log_event
 from hybrid_mp.core.simulation import Stage
 from hybrid_mp.interface.phase import HALF_WIDTH, heaviside_water
-from hybrid_mp.interface.pockets import OPEN, WATER, _global_index, equivalent_diameter, find_pockets
+from hybrid_mp.interface.pockets import OPEN, WATER, equivalent_diameter, find_pockets
 from hybrid_mp.kernels.particles import sample_mac
 from hybrid_mp.particles.clusters import find_clusters
 
@@ -229,53 +235,45 @@ class Conversion(Stage):
         a_air = bubble_air(absorbed["radius"], dim)
         out["absorbed_air"] = float(a_air.sum())
         p_in = self.rho_a * (a_air[:, None] * absorbed["velocity"]).sum(axis=0)
-        work = phi.data.copy()
         owned = lay.owned
+        work = _Work(phi, owned)  # the ghosted block copied on the first write
         # 3. level set -> SPH: small pockets (with what was absorbed into them)
         small = table[table["diameter"] < self.to_bubbles * h]
-        new_pos, new_rad = [np.zeros((0, 3))], [np.zeros(0)]
-        index = _global_index(self.leaf, lay)[0][owned]
-        centres = self.leaf.coordinates(lay, ghosted=False)
-        r_max = self.r_max_cells * h
-        pocket_air = 0.0
-        for row in small:
-            extra = float(a_air[absorbed["label"] == row["label"]].sum())
-            mine = self._pocket_cells(labels, row["label"], work[owned])
-            pos, rad, water = pocket_to_bubbles(work[owned], mine, 1, centres, index, h, dim,
-                                                row["volume"] + extra, r_max, comm)
-            # the bubbles hold exactly the air the level set gave up (plus what was absorbed)
-            gone = self._sum(air_volume(work[owned], h, dim) - air_volume(water, h, dim))
-            rad = np.full(len(rad), float(bubble_radius((gone + extra) / len(rad), dim)))
-            work[owned] = water
-            new_pos.append(pos)
-            new_rad.append(rad)
-            pocket_air += gone
-        new_pos, new_rad = np.concatenate(new_pos), np.concatenate(new_rad)
+        new_pos, new_rad, pocket_air, turned = self._pockets_to_bubbles(work, labels, small,
+                                                                         absorbed, a_air)
         out["to_bubbles"] = float(len(small))
         out["to_bubbles_air"] = pocket_air
-        classes[work[owned] != phi.owned] = WATER_CELL  # the pockets that became bubbles
-        before_writes = work[owned].copy()
+        classes.reshape(-1)[turned] = WATER_CELL  # the pockets that became bubbles
         # 2. (cont.) bubbles absorbed into the pockets that stay: eq. 14 into that pocket
-        into_levelset = 0.0
+        into_levelset, groups = 0.0, []
         for label in np.unique(absorbed["label"]):
             if label in small["label"]:
                 continue
             take = absorbed["label"] == label
             into_levelset += float(a_air[take].sum())
-            work = bubbles_to_phi(work, owned, self.leaf.local_origin(lay), h, dim,
-                                  absorbed["position"][take], absorbed["radius"][take],
-                                  self.support * absorbed["radius"][take], comm)[0]
+            groups.append((absorbed["position"][take], absorbed["radius"][take],
+                           self.support * absorbed["radius"][take]))
+        written = [np.empty(0, np.int64)]
+        if groups:
+            written.append(write_clusters(work.block(), owned, self.leaf.local_origin(lay), h,
+                                          dim, groups, comm)[3])
         # 4. SPH -> level set: clusters that reached to_levelset
-        removed, p_clusters, count, refused = self._clusters_to_phi(work, owned, lay, labels)
+        removed, p_clusters, count, refused, cells = self._clusters_to_phi(work, owned, lay,
+                                                                           labels)
+        written.append(cells)
         p_in = p_in + p_clusters
         out["to_levelset"], out["to_levelset_air"] = float(count), removed
         out["refused"] = float(refused)
-        classes[(work[owned] != before_writes) & (work[owned] > -HALF_WIDTH * h)] = POCKET_CELL
+        written = np.unique(np.concatenate(written))
+        if len(written):
+            now = work.owned_values(written)
+            classes.reshape(-1)[written[now > -HALF_WIDTH * h]] = POCKET_CELL
         self.previous.owned[...] = classes
         # 5., 6. write, reseed, momentum; then the bubbles made from pockets
         new_vel = self._add_bubbles(new_pos, new_rad)
         p_out = self.rho_a * (bubble_air(new_rad, dim)[:, None] * new_vel).sum(axis=0)
-        out["levelset_air_change"] = self._write(state, work, owned, lay, p_in - p_out)
+        candidates = np.union1d(turned, written)
+        out["levelset_air_change"] = self._write(state, work, candidates, lay, p_in - p_out)
         out["momentum"] = float(np.linalg.norm((p_in - p_out)[:dim]))
         # the pockets after the writes (until the next search): those that stayed, with the air
         # written into them, and the clusters as pockets of their own
@@ -286,6 +284,39 @@ class Conversion(Stage):
             out["to_levelset_air"] + into_levelset - out["to_bubbles_air"])
         return out
 
+    def _pockets_to_bubbles(self, work, labels, small, absorbed, a_air):
+        """Collective: step 3 for every pocket of `small` at once (the rows of the pockets
+        below to_bubbles): their cells, and the water cells of the smeared band up to one more
+        face step out (find_pockets grows labels 2 steps into the band; in 3D a band cell can
+        lie 3 steps from the nearest air cell; a band cell next to two pockets goes to the
+        first), become water in `work`; the bubbles hold exactly the air the level set gave up
+        there plus what was absorbed into the pocket. Returns (positions, radii, their air, the
+        flat indices of the owned cells that became water). Nothing is touched without small
+        pockets."""
+        dim, h = self.dim, self.h
+        if not len(small):
+            return np.zeros((0, 3)), np.zeros(0), 0.0, np.empty(0, np.int64)
+        phi = self.iface.phi_leaf.owned
+        cells, owner = _pocket_cells(labels, phi, small["label"], dim, h)
+        shape = labels.shape
+        kji = np.unravel_index(cells, shape)
+        lay = self.leaf.cells
+        gid = np.zeros(len(cells), np.int64)
+        xyz = np.zeros((len(cells), 3))
+        for d in range(dim):  # the owned cells' global indices and centres (grid.coordinates)
+            idx = kji[2 - d] + lay.own_start[d]
+            gid += idx * int(np.prod(self.leaf.n[:d], dtype=np.int64))
+            xyz[:, d] = self.leaf.origin[d] + (idx + lay.stagger[d]) * h
+        extra = np.array([float(a_air[absorbed["label"] == label].sum())
+                          for label in small["label"]])
+        values = phi[kji]
+        pos, which, gone = pockets_to_bubbles(values, owner, gid, xyz, small["volume"] + extra,
+                                              h, dim, self.r_max_cells * h, self.grid.comm)
+        per = np.bincount(which, minlength=len(small))
+        rad = bubble_radius((gone + extra)[which] / per[which], dim)
+        work.set_owned(cells, -HALF_WIDTH * h)
+        return pos, np.asarray(rad, dtype=float), float(gone.sum()), cells
+
     def _pocket_budget(self, meta, phi, classes, table):
         """Collective: what happened to the pockets' air since the last search (after its
         conversions), from each cell's class then (`self.previous`) and now: VENTED, the air
@@ -294,28 +325,22 @@ class Conversion(Stage):
         off); LEVELSET_AIR, the rest of the change of the pockets' air (what the level set's
         advection, reinitialisation and markers did to it; + gained, - lost)."""
         prev = self.previous.owned
-        cell_air = 1.0 - heaviside_water(phi, self.h)
-        vented = self._sum(float(cell_air[(prev == POCKET_CELL) & (classes == OPEN_CELL)].sum()))
-        formed = self._sum(float(cell_air[(prev == OPEN_CELL) & (classes == POCKET_CELL)].sum()))
-        vented, formed = vented * self.h**self.dim, formed * self.h**self.dim
+
+        def air(cells):  # the smeared air of those cells (only theirs is computed)
+            return self._sum(float((1.0 - heaviside_water(phi[cells], self.h)).sum()))
+
+        vented = air((prev == POCKET_CELL) & (classes == OPEN_CELL)) * self.h**self.dim
+        formed = air((prev == OPEN_CELL) & (classes == POCKET_CELL)) * self.h**self.dim
         change = float(table["volume"].sum()) - meta["conversion_pocket_air"]
         return {"vented_air": vented, "formed_air": formed,
                 "levelset_air": change + vented - formed}
 
-    def _pocket_cells(self, labels, label, phi):
-        """1 on the owned cells of pocket `label` and on the water cells of the smeared band
-        up to one more face step out (find_pockets grows labels 2 steps into the band; in 3D
-        a band cell can lie 3 steps from the nearest air cell), else 0."""
-        region = labels == label
-        band = (labels == WATER) & (phi > -HALF_WIDTH * self.h)
-        region |= _dilate(region, self.dim) & band
-        return region.astype(np.int64)
-
     def _clusters_to_phi(self, work, owned, lay, pocket_labels):
-        """Collective: write the clusters above to_levelset into `work`, remove their bubbles;
-        (their air, their momentum (3,), how many clusters, how many refused: clusters whose
-        supports reach the open air or its smeared band (`pocket_labels` OPEN), or whose air eq. 14
-        could not add within KEEP, left as bubbles)."""
+        """Collective: write the clusters above to_levelset into `work` (`transfer.
+        write_clusters`, all in one call), remove their bubbles; (their air, their momentum
+        (3,), how many clusters, how many refused: clusters whose supports reach the open air
+        or its smeared band (`pocket_labels` OPEN), or whose air eq. 14 could not add within
+        KEEP, left as bubbles; the flat indices of the owned cells written)."""
         dim, h, comm, bs = self.dim, self.h, self.grid.comm, self.bubbles
         MPI = _mpi()
         r = bs["radius"]
@@ -333,26 +358,24 @@ class Conversion(Stage):
         labels, inverse = np.unique(members["label"], return_inverse=True)
         c_air = np.bincount(inverse, m_air, len(labels))
         chosen = labels[equivalent_diameter(c_air, dim) >= d_min]
+        if not len(chosen):
+            return 0.0, np.zeros(3), 0, 0, np.empty(0, np.int64)
+        near_open = np.zeros(work.block().shape, dtype=bool)
+        near_open[owned] = pocket_labels == OPEN
+        takes = [members["label"] == label for label in chosen]
+        groups = [(members["position"][t], members["radius"][t], self.support * members["radius"][t])
+                  for t in takes]
+        _, _, ok, cells = write_clusters(work.block(), owned, self.leaf.local_origin(lay), h, dim,
+                                         groups, comm, forbid=near_open, keep=KEEP)
         p = np.zeros(3)
         total = 0.0
-        done = []
-        near_open = np.zeros(work.shape, dtype=bool)
-        near_open[owned] = pocket_labels == OPEN
-        for label in chosen:
-            take = members["label"] == label
-            pos, rad = members["position"][take], members["radius"][take]
-            target = float(m_air[take].sum())
-            new, _, got = bubbles_to_phi(work, owned, self.leaf.local_origin(lay), h, dim, pos,
-                                         rad, self.support * rad, comm, forbid=near_open)
-            if not abs(got - target) <= KEEP * target:  # nan: near the open air
-                continue
-            work[...] = new
-            done.append(label)
+        for take in (t for t, y in zip(takes, ok) if y):
             p += self.rho_a * (m_air[take][:, None] * members["velocity"][take]).sum(axis=0)
-            total += target
-        if done:
+            total += float(m_air[take].sum())
+        done = chosen[ok]
+        if len(done):
             bs.remove(np.isin(cl.labels, done))
-        return total, p, len(done), len(chosen) - len(done)
+        return total, p, len(done), len(chosen) - len(done), cells
 
     def _add_bubbles(self, positions, radii):
         """Collective: the bubbles made from pockets (the same list on every rank) added on the
@@ -375,25 +398,38 @@ class Conversion(Stage):
                          velocity=u, density=np.full(len(pos), self.rho_a))
         return vel
 
-    def _write(self, state, work, owned, lay, momentum):
-        """Collective: set the changed owned leaf cells, reseed there, give the grid
-        `momentum`; returns the change of the level set's air."""
+    def _write(self, state, work, candidates, lay, momentum):
+        """Collective: set the owned leaf cells of `candidates` (flat indices) whose value in
+        `work` differs from phi, reseed there, give the grid `momentum`; returns the change of
+        the level set's air (the smeared measure of the changed cells). PETSc log event
+        `conversion_write`."""
+        with log_event("conversion_write"):
+            return self._write_cells(state, work, candidates, lay, momentum)
+
+    def _write_cells(self, state, work, candidates, lay, momentum):
         comm = self.grid.comm
         iface, phi = self.iface, self.iface.phi_leaf
-        changed = work[owned] != phi.owned
-        if not comm.allreduce(int(changed.any())):
+        shape = phi.owned.shape
+        kji = np.unravel_index(candidates, shape)
+        old = phi.owned[kji]
+        new = work.owned_values(candidates)
+        moved = new != old
+        if not comm.allreduce(int(moved.any())):
             return 0.0
-        before = self._sum(air_volume(phi.owned, self.h, self.dim))
+        kji = tuple(c[moved] for c in kji)
+        old, new = old[moved], new[moved]
+        change = self._sum((float(heaviside_water(old, self.h).sum())
+                            - float(heaviside_water(new, self.h).sum())) * self.h**self.dim)
         beta_old = iface.face_coefficients(self.rho_w, self.rho_a, self.rule)
-        kji = np.argwhere(changed)
-        cells = kji[:, ::-1] + np.array(lay.own_start, dtype=np.int64)
-        iface.set_phi(cells, work[owned][changed])
+        cells = np.stack(kji[::-1], axis=1) + np.array(lay.own_start, dtype=np.int64)
+        iface.set_phi(cells, new)
         beta_new = iface.face_coefficients(self.rho_w, self.rho_a, self.rule)
         self._give_momentum(state, beta_old, beta_new, momentum)
         if iface.markers is not None:
-            region = _dilate(changed, self.dim)
-            iface.reseed(region, state.step)
-        return self._sum(air_volume(phi.owned, self.h, self.dim)) - before
+            changed = np.zeros(shape, dtype=bool)
+            changed[kji] = True
+            iface.reseed(_dilate(changed, self.dim), state.step)
+        return change
 
     def _give_momentum(self, state, beta_old, beta_new, momentum):
         """Collective: add momentum (3,) to the faces whose 1/rho changed (module docstring)."""
@@ -458,6 +494,57 @@ class Conversion(Stage):
 
     def figures(self):
         return self._figures
+
+
+class _Work:
+    """The conversion's working copy of phi_leaf's ghosted block, made on the first write (a
+    step that converts nothing copies nothing)."""
+
+    def __init__(self, phi, owned):
+        self.phi, self.owned, self.data = phi, owned, None
+
+    def block(self):
+        if self.data is None:
+            self.data = self.phi.data.copy()
+        return self.data
+
+    def owned_values(self, cells):
+        """The values at flat owned indices (phi's where nothing was written)."""
+        src = self.phi.owned if self.data is None else self.data[self.owned]
+        return src[np.unravel_index(cells, src.shape)]
+
+    def set_owned(self, cells, value):
+        view = self.block()[self.owned]
+        view[np.unravel_index(cells, view.shape)] = value
+
+
+def _pocket_cells(labels, phi, pockets, dim, h):
+    """(flat indices, pocket number) of the owned cells of the pockets `pockets` (sorted
+    labels) and of the water cells of the smeared band (labels WATER, phi > -HALF_WIDTH h) one
+    face step beyond them within the block; a band cell next to several of them goes to the
+    first (the order in which one pocket after the other would have taken it)."""
+    flat = labels.reshape(-1)
+    cand = np.flatnonzero(flat >= 0)
+    where = np.minimum(np.searchsorted(pockets, flat[cand]), len(pockets) - 1)
+    mine = pockets[where] == flat[cand]
+    cells, owner = cand[mine], where[mine]
+    shape = labels.shape
+    kji = np.unravel_index(cells, shape)
+    strides = (shape[1] * shape[2], shape[2], 1)
+    near, near_owner = [], []
+    for a in range(3 - dim, 3):
+        for step in (-1, 1):
+            inside = (kji[a] + step >= 0) & (kji[a] + step < shape[a])
+            near.append(cells[inside] + step * strides[a])
+            near_owner.append(owner[inside])
+    near, near_owner = np.concatenate(near), np.concatenate(near_owner)
+    band = (flat[near] == WATER) & (phi[np.unravel_index(near, shape)] > -HALF_WIDTH * h)
+    near, near_owner = near[band], near_owner[band]
+    order = np.lexsort((near_owner, near))
+    near, near_owner = near[order], near_owner[order]
+    first = np.ones(len(near), dtype=bool)
+    first[1:] = near[1:] != near[:-1]
+    return np.concatenate([cells, near[first]]), np.concatenate([owner, near_owner[first]])
 
 
 def _classes(labels):

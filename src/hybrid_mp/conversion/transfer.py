@@ -23,9 +23,12 @@ written and c, added are nan (the stage forbids the open air and its smeared ban
 there blows the thin water between the cluster and the air away, docs/conversion.md).
 All bubbles of the cluster are given on every rank (each splats them into its ghosted block,
 only the box of cells around their supports: the cost follows the cluster, not the block);
-the volumes are reduced over `comm`.
+the volumes are reduced over `comm`. `write_clusters` writes several clusters in one call:
+those whose boxes share no cell are bisected together (one allreduce per iteration for all),
+so a step's collectives do not grow with its number of clusters (`bubbles_to_phi` is one).
 
-Level set -> SPH, `pocket_to_bubbles`: a pocket of air A becomes N = ceil(A / a_max) bubbles
+Level set -> SPH, `pocket_to_bubbles` (`pockets_to_bubbles`: several pockets from one list of
+their cells, one allgather): a pocket of air A becomes N = ceil(A / a_max) bubbles
 of equal radius (a_max: the air of a bubble of radius r_max; so N = 1 for a pocket below one
 largest bubble), each holding A / N, at the centres of the pocket's N deepest cells (largest
 phi, ties by global index: the same on any rank count); the pocket's cells become water
@@ -36,6 +39,7 @@ import math
 
 import numpy as np
 
+from hybrid_mp.core.profiling import log_event
 from hybrid_mp.interface.phase import HALF_WIDTH, heaviside_water
 from hybrid_mp.kernels import conversion as K
 
@@ -63,62 +67,149 @@ def _sum(comm, value):
 
 def bubbles_to_phi(phi, owned, origin, h, dim, positions, radii, support, comm=None,
                    rtol=1e-4, iterations=100, forbid=None):
-    """(new phi block, iso-value c, air added) for the bubbles (module docstring); c and
-    added are nan when the supports reach a `forbid` cell (then phi is returned unchanged).
+    """(new phi block, iso-value c, air added) for the bubbles of one cluster (module
+    docstring; `write_clusters` with one cluster, on a copy of phi); c and added are nan when
+    the supports reach a `forbid` cell (then phi is returned unchanged).
 
     phi: the ghosted (z, y, x) block (not modified); owned: its owned slices; origin: the
     position of the block's cell (0, 0, 0) centre, (x, y, z); positions (n, 3), radii and
     support (n,): every bubble of the cluster(s), the same on every rank."""
-    pos = np.ascontiguousarray(positions, dtype=float).reshape(-1, 3)
-    radii = np.asarray(radii, dtype=float)
-    support = np.ascontiguousarray(support, dtype=float)
-    air = np.ascontiguousarray(bubble_air(radii, dim))
-    target = float(air.sum())
     out = phi.copy()
-    # work on the box of cells around the supports (one cell of margin for the gradient)
-    box, inner = _box(phi.shape, owned, origin, h, dim, pos, support)
-    sub = phi[box]
-    temp = np.zeros(sub.shape)
-    if temp.size:
-        org = np.asarray(origin, dtype=float) + np.array([b.start for b in box[::-1]]) * h
-        K.splat(pos, air, support, len(pos), org, float(h), temp)
-    axes = tuple(a for a in range(3 - dim, 3) if temp.shape[a] > 1)
-    grads = np.gradient(temp, h, axis=axes) if temp.size and axes else []
-    grads = [grads] if isinstance(grads, np.ndarray) else grads
-    norm = np.sqrt(sum(g * g for g in grads)) if len(grads) else np.zeros(temp.shape)
-    reach = temp > 0
-    if forbid is not None:
-        hit = bool((reach[inner] & forbid[box][inner]).any())
+    c, added, _, _ = write_clusters(out, owned, origin, h, dim, [(positions, radii, support)],
+                                    comm, rtol, iterations, forbid)
+    return out, float(c[0]), float(added[0])
+
+
+def write_clusters(phi, owned, origin, h, dim, clusters, comm=None, rtol=1e-4, iterations=100,
+                   forbid=None, keep=None):
+    """PETSc log event `write_clusters`. Eq. 14 for several clusters at once, written into `phi` (the ghosted block) in place,
+    each with its own iso-value, as if written one after the other in the given order.
+
+    clusters: a list of (positions (n, 3), radii (n,), support (n,)), the same on every rank.
+    A cluster is written unless its supports reach a `forbid` cell (c, added nan) or, with
+    `keep`, eq. 14 cannot add its air within that fraction. Clusters whose boxes (supports
+    plus the gradient's cells) share no cell are independent: they are bisected together,
+    one allreduce per iteration for all of them (and one for their largest phi_temp and
+    forbid test, one for the air they start from); a cluster whose box meets an earlier one's
+    waits for a later round, so the result is that of the one-by-one order, bit for bit.
+    Returns (c, added, written) arrays (one entry per cluster) and the flat indices (C order
+    of the owned block) of the owned cells whose value changed, possibly repeated."""
+    with log_event("write_clusters"):
+        return _write_clusters(phi, owned, origin, h, dim, clusters, comm, rtol, iterations,
+                               forbid, keep)
+
+
+def _write_clusters(phi, owned, origin, h, dim, clusters, comm, rtol, iterations, forbid, keep):
+    n = len(clusters)
+    c_all, got_all = np.full(n, math.nan), np.full(n, math.nan)
+    written = np.zeros(n, dtype=bool)
+    changed = [np.empty(0, np.int64)]
+    own_shape = tuple(s.stop - s.start for s in owned)
+    for batch in _rounds(clusters, h, dim):
+        work = [_Splat(phi, owned, origin, h, dim, *clusters[j]) for j in batch]
+        k = len(work)
+        high = np.zeros(2 * k)  # hit (forbid) flags, then the largest phi_temp
+        for i, w in enumerate(work):
+            if forbid is not None and w.temp.size:
+                high[i] = float((w.reach[w.inner] & forbid[w.box][w.inner]).any())
+            high[k + i] = float(w.temp.max()) if w.temp.size else 0.0
         if comm is not None and comm.size > 1:
-            hit = bool(comm.allreduce(int(hit), op=_max()))
-        if hit:
-            return out, math.nan, math.nan
-    cap = float(support.max()) + 2.0 * h if len(support) else 2.0 * h
-    base = _sum(comm, air_volume(sub[inner], h, dim))
+            comm.Allreduce(_mpi().IN_PLACE, high, op=_max())
+        hit, top = high[:k] > 0, high[k:]
+        target = np.array([w.target for w in work])
+        live = ~hit & (target > 0) & (top > 0)
+        base = _sum(comm, np.array([air_volume(w.sub[w.inner], h, dim) if live[i] else 0.0
+                                    for i, w in enumerate(work)]))
+        c = np.where(hit, math.nan, math.inf)
+        got = np.where(hit, math.nan, 0.0)
+        # added(lo) >= target >= added(hi): above the largest phi_temp only the smeared band
+        # of the deepest cells is left
+        lo, hi = top * 1e-12, 4.0 * top
+        active = live.copy()
+        for _ in range(iterations):
+            if not active.any():
+                break
+            c[active] = np.sqrt(lo[active] * hi[active])
+            local = np.array([w.air(c[i]) if active[i] else 0.0 for i, w in enumerate(work)])
+            g = _sum(comm, local) - base
+            got[active] = g[active]
+            done = active & (np.abs(g - target) <= rtol * target)
+            more = active & ~done
+            lo = np.where(more & (g > target), c, lo)
+            hi = np.where(more & ~(g > target), c, hi)
+            active = more
+        ok = ~hit if keep is None else ~hit & (np.abs(got - target) <= keep * target)
+        for i, w in enumerate(work):
+            if ok[i] and live[i]:
+                changed.append(w.write(phi, c[i], own_shape))
+        c_all[batch], got_all[batch], written[batch] = c, got, ok
+    return c_all, got_all, written, np.concatenate(changed)
 
-    def merged(c):
-        dist = np.clip((temp - c) / np.maximum(norm, 1e-300), -cap, cap)
-        return np.where(reach, np.maximum(sub, dist), sub)
 
-    def added(c):
-        return _sum(comm, air_volume(merged(c)[inner], h, dim)) - base
+class _Splat:
+    """One cluster's eq. 14 on this rank: phi_temp on the box of cells around its supports
+    (one cell of margin for the gradient), the distance to an iso-value and the merge."""
 
-    top = float(temp.max()) if temp.size else 0.0
-    top = comm.allreduce(top, op=_max()) if comm is not None and comm.size > 1 else top
-    if target <= 0 or top <= 0:
-        return out, math.inf, 0.0
-    # added(lo) >= target >= added(hi): above the largest phi_temp only the smeared band of
-    # the deepest cells is left
-    lo, hi = top * 1e-12, 4.0 * top
-    c, got = hi, added(hi)
-    for _ in range(iterations):
-        c = math.sqrt(lo * hi)
-        got = added(c)
-        if abs(got - target) <= rtol * target:
-            break
-        lo, hi = (c, hi) if got > target else (lo, c)
-    out[box] = merged(c)
-    return out, c, got
+    def __init__(self, phi, owned, origin, h, dim, positions, radii, support):
+        pos = np.ascontiguousarray(positions, dtype=float).reshape(-1, 3)
+        radii = np.asarray(radii, dtype=float)
+        support = np.ascontiguousarray(support, dtype=float)
+        air = np.ascontiguousarray(bubble_air(radii, dim))
+        self.target = float(air.sum())
+        self.h, self.dim = h, dim
+        self.box, self.inner = _box(phi.shape, owned, origin, h, dim, pos, support)
+        self.sub = phi[self.box].copy()
+        self.temp = temp = np.zeros(self.sub.shape)
+        if temp.size:
+            org = np.asarray(origin, dtype=float) + np.array([b.start for b in self.box[::-1]]) * h
+            K.splat(pos, air, support, len(pos), org, float(h), temp)
+        axes = tuple(a for a in range(3 - dim, 3) if temp.shape[a] > 1)
+        grads = np.gradient(temp, h, axis=axes) if temp.size and axes else []
+        grads = [grads] if isinstance(grads, np.ndarray) else grads
+        self.norm = np.sqrt(sum(g * g for g in grads)) if len(grads) else np.zeros(temp.shape)
+        self.reach = temp > 0
+        self.cap = float(support.max()) + 2.0 * h if len(support) else 2.0 * h
+        self.owned_start = [o.start for o in owned]
+
+    def merged(self, c):
+        dist = np.clip((self.temp - c) / np.maximum(self.norm, 1e-300), -self.cap, self.cap)
+        return np.where(self.reach, np.maximum(self.sub, dist), self.sub)
+
+    def air(self, c):
+        """This rank's smeared air in the box's owned cells with the iso-value c."""
+        return air_volume(self.merged(c)[self.inner], self.h, self.dim)
+
+    def write(self, phi, c, own_shape):
+        """phi[box] = the merge at c; the flat owned indices of the owned cells it changed."""
+        new = self.merged(c)
+        phi[self.box] = new
+        moved = np.argwhere(new[self.inner] != self.sub[self.inner])
+        if not len(moved):
+            return np.empty(0, np.int64)
+        first = [b.start + i.start - o for b, i, o in zip(self.box, self.inner, self.owned_start)]
+        return np.ravel_multi_index(tuple((moved + first).T), own_shape)
+
+
+def _rounds(clusters, h, dim):
+    """The clusters (indices) in rounds of clusters whose boxes share no cell, each cluster
+    in the round after the last one holding an earlier cluster it overlaps (the same on every
+    rank: from the physical extents of the supports, widened by the boxes' cell margins)."""
+    n = len(clusters)
+    if not n:
+        return []
+    lo, hi = np.full((n, 3), np.inf), np.full((n, 3), -np.inf)
+    for j, (pos, _, support) in enumerate(clusters):
+        pos = np.asarray(pos, dtype=float).reshape(-1, 3)
+        s = np.asarray(support, dtype=float)
+        if len(pos):
+            lo[j] = (pos - s[:, None]).min(axis=0) - 3.0 * h
+            hi[j] = (pos + s[:, None]).max(axis=0) + 3.0 * h
+    lo[:, dim:], hi[:, dim:] = 0.0, 0.0
+    level = np.zeros(n, np.int64)
+    for j in range(1, n):
+        meet = np.all((lo[:j] <= hi[j]) & (hi[:j] >= lo[j]), axis=1)
+        level[j] = level[:j][meet].max() + 1 if meet.any() else 0
+    return [np.flatnonzero(level == r) for r in range(int(level.max()) + 1)]
 
 
 def _box(shape, owned, origin, h, dim, pos, support):
@@ -142,32 +233,68 @@ def _box(shape, owned, origin, h, dim, pos, support):
     return tuple(box), tuple(inner)
 
 
-def _max():
+def _mpi():
     from mpi4py import MPI
 
-    return MPI.MAX
+    return MPI
+
+
+def _max():
+    return _mpi().MAX
 
 
 def pocket_to_bubbles(phi, labels, label, centres, index, h, dim, air, r_max, comm=None):
-    """(positions (N, 3), radii (N,), new owned phi) for pocket `label` holding `air`.
+    """(positions (N, 3), radii (N,), new owned phi) for pocket `label` holding `air`
+    (`pockets_to_bubbles` for one pocket).
 
     phi: the owned (z, y, x) block; labels: the pockets' labels of those cells
     (`pockets.Pockets.labels`); centres: (x, y, z) arrays of the owned cell centres
     (broadcastable); index: the owned cells' global indices; r_max: the largest bubble radius.
     Collective over comm (the deepest cells are agreed over the ranks)."""
-    n = max(1, math.ceil(air / float(bubble_air(r_max, dim))))
-    mine = np.flatnonzero((labels == label).reshape(-1))
-    depth = phi.reshape(-1)[mine]
-    gid = np.broadcast_to(index, phi.shape).reshape(-1)[mine]
-    top = np.lexsort((gid, -depth))[:n]
-    X = [np.broadcast_to(c, phi.shape).reshape(-1)[mine][top] for c in centres]
-    local = np.stack([-depth[top], gid[top].astype(float), *X], axis=1)
-    every = np.concatenate(comm.allgather(local)) if comm is not None and comm.size > 1 else local
-    best = every[np.lexsort((every[:, 1], every[:, 0]))][:n]
-    positions = np.zeros((len(best), 3))
-    positions[:, :3] = best[:, 2:5]
-    if dim == 2:
-        positions[:, 2] = 0.0
-    radii = np.full(len(best), float(bubble_radius(air / len(best), dim)))
+    cells = np.flatnonzero((labels == label).reshape(-1))
+    gid = np.broadcast_to(index, phi.shape).reshape(-1)[cells]
+    xyz = np.stack([np.broadcast_to(c, phi.shape).reshape(-1)[cells] for c in centres], axis=1)
+    positions, _, _ = pockets_to_bubbles(phi.reshape(-1)[cells], np.zeros(len(cells), np.int64),
+                                         gid, xyz, [air], h, dim, r_max, comm)
+    radii = np.full(len(positions), float(bubble_radius(air / len(positions), dim)))
     water = np.where(labels == label, -HALF_WIDTH * h, phi)
     return positions, radii, water
+
+
+def pockets_to_bubbles(phi, owner, gid, xyz, air, h, dim, r_max, comm=None):
+    """Level set -> SPH for several pockets at once, from the list of their cells on this
+    rank: phi, owner (the pocket, 0 .. k-1), gid (global index) and xyz (m, 3) (centre) of
+    each cell; air (k,): each pocket's air, which sets its number of bubbles
+    N_j = ceil(air_j / a_max), placed at the centres of its N_j deepest cells (largest phi,
+    ties by global index: the same on any rank count); one allgather for all pockets.
+    Returns (positions (N, 3), the pocket of each bubble (N,), the air the cells give up
+    when they become water (-HALF_WIDTH h, which holds none), per pocket (k,), reduced over
+    comm: their smeared measure). The caller writes the water. PETSc log event
+    `pockets_to_bubbles`."""
+    with log_event("pockets_to_bubbles"):
+        return _pockets_to_bubbles(phi, owner, gid, xyz, air, h, dim, r_max, comm)
+
+
+def _pockets_to_bubbles(phi, owner, gid, xyz, air, h, dim, r_max, comm):
+    air = np.asarray(air, dtype=float)
+    k = len(air)
+    count = np.maximum(1, np.ceil(air / float(bubble_air(r_max, dim)))).astype(np.int64)
+    lost = np.bincount(owner, 1.0 - heaviside_water(phi, h), k) * h**dim
+    local = _deepest(owner, -phi, gid.astype(float), xyz, count)
+    every = np.concatenate(comm.allgather(local)) if comm is not None and comm.size > 1 else local
+    best = _deepest(every[:, 0].astype(np.int64), every[:, 1], every[:, 2], every[:, 3:], count)
+    positions = np.ascontiguousarray(best[:, 3:6])
+    if dim == 2:
+        positions[:, 2] = 0.0
+    return positions, best[:, 0].astype(np.int64), _sum(comm, lost)
+
+
+def _deepest(owner, depth, gid, xyz, count):
+    """Rows (owner, depth, gid, x, y, z) of each owner's count[owner] first cells ordered by
+    (depth, gid), sorted by owner then that order."""
+    order = np.lexsort((gid, depth, owner))
+    sorted_owner = owner[order]
+    rank = np.arange(len(order)) - np.searchsorted(sorted_owner, sorted_owner)  # within its owner
+    take = order[rank < count[sorted_owner]]
+    return np.column_stack([owner[take].astype(float), depth[take], gid[take],
+                            xyz[take]]).reshape(-1, 6)
