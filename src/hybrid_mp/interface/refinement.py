@@ -60,6 +60,24 @@ def _blocks(a, f, dim):
     return a.reshape(nz // fz, fz, ny // f, f, nx // f, f)
 
 
+def _block_mean(a, f, dim):
+    """_blocks(a, f, dim).mean(axis=(1, 3, 5)) bit for bit, without numpy's multi-axis
+    reduction (its iterator is most of the cost): for f < 8 numpy sums each block as the
+    rows along x (each from its first element on), added one after the other in (z, y) order,
+    then divides by the block's size; f >= 8 (pairwise rows) takes numpy's mean."""
+    b = _blocks(a, f, dim)
+    if f >= 8:
+        return b.mean(axis=(1, 3, 5))
+    total = None
+    for i in range(b.shape[1]):
+        for j in range(f):
+            row = b[:, i, :, j, :, 0]
+            for k in range(1, f):
+                row = row + b[:, i, :, j, :, k]
+            total = row if total is None else total + row
+    return total / (b.shape[1] * f * f)
+
+
 class Refinement:
     """The mask of refined base cells and the transfers between the base and the leaf grid."""
 
@@ -240,7 +258,7 @@ def water_fraction(base, phi_leaf):
     on the owned base cells; the ghosts are refreshed (collective; beyond walls: mirrors)."""
     hw = heaviside_water(phi_leaf.owned, phi_leaf.grid.h)
     out = _scratch(base, base.cells, "water")
-    out.owned[...] = _blocks(hw, _factor(base, phi_leaf), base.dim).mean(axis=(1, 3, 5))
+    out.owned[...] = _block_mean(hw, _factor(base, phi_leaf), base.dim)
     out.update_ghosts()
     return out.data.copy()
 
@@ -257,13 +275,18 @@ def face_coefficients(base, phi_leaf, rho_water, rho_air):
     phi_leaf.fill_wall_ghosts(depth=f // 2)  # dual cells of wall faces reach half a cell out
     lay = phi_leaf.layout
     o, n = lay.owned_offset, lay.own_shape
+    r = f // 2
+    # H once on the owned cells and half a base cell beyond them along every axis: each
+    # axis's dual cells are a part of it
+    grow = [r if e < g.dim else 0 for e in range(3)]
+    hw_all = heaviside_water(phi_leaf.data[tuple(slice(o[e] - grow[e], o[e] + n[e] + grow[e])
+                                                 for e in range(3))[::-1]], phi_leaf.grid.h)
     out = []
     for d in range(g.dim):
         ax = 2 - d
-        sl = [slice(o[e], o[e] + n[e]) for e in range(3)][::-1]  # (z, y, x)
-        sl[ax] = slice(o[d] - f // 2, o[d] + n[d] + f // 2)  # n / f + 1 dual cells
-        hw = heaviside_water(phi_leaf.data[tuple(sl)], phi_leaf.grid.h)
-        theta = _blocks(hw, f, g.dim).mean(axis=(1, 3, 5))
+        sl = [slice(grow[e], grow[e] + n[e]) for e in range(3)][::-1]  # (z, y, x)
+        sl[ax] = slice(0, n[d] + 2 * r)  # n / f + 1 dual cells
+        theta = _block_mean(hw_all[tuple(sl)], f, g.dim)
         fl = g.faces[d]
         t = _scratch(base, fl, f"theta{d}")
         own = [slice(0, m) for m in fl.own_shape[::-1]]
