@@ -261,3 +261,48 @@ def test_uniform_grid_band_restriction_keeps_the_narrow_band(tmp_path, monkeypat
     # outside the band phi is its clamped sign
     outside = band.mask.tile_mask == 0
     assert np.all(np.abs(b[outside]) == band.mask.cap)
+
+
+@pytest.mark.parametrize("dim, levels", [(2, 1), (3, 1), (3, 2)])
+def test_face_coefficients_equal_their_definition_bit_for_bit(dim, levels):
+    """refinement.face_coefficients (H once for all axes, the dual cells' means by explicit
+    adds) equals the definition written out: per axis H of the dual cells' leaf cells and
+    numpy's mean over each block; water_fraction likewise; heaviside_water equals its formula
+    on every cell (band, clip, exactly +-1.5 h, NaN) of arrays and views."""
+    from hybrid_mp.core.grid import Grid
+    from hybrid_mp.interface.interface import Interface
+    from hybrid_mp.interface.phase import HALF_WIDTH, heaviside_water
+    from hybrid_mp.interface.refinement import _blocks, face_coefficients, water_fraction
+
+    def formula(phi, h):
+        p = np.clip(phi / (HALF_WIDTH * h), -1.0, 1.0)
+        return 0.5 * (1.0 - p - np.sin(np.pi * p) / np.pi)
+
+    base = Grid([0.4] * dim, 16)
+    leaf = Interface(base, levels=levels).phi_leaf
+    h, f = leaf.grid.h, 2**levels
+    X = leaf.grid.coordinates(leaf.layout)
+    rng = np.random.default_rng(4)
+    phi = X[1] - 0.15 + 0.02 * np.sin(30 * X[0]) + rng.normal(0, 0.3 * h, leaf.data.shape)
+    leaf.data[...] = np.clip(phi, -8 * h, 8 * h)
+    leaf.data.flat[:4] = [1.5 * h, -1.5 * h, 0.0, np.nextafter(1.5 * h, 0)]
+    leaf.update_ghosts()
+    got = face_coefficients(base, leaf, 1000.0, 1.2)
+    lay = leaf.layout
+    o, n = lay.owned_offset, lay.own_shape
+    for d in range(dim):
+        sl = [slice(o[e], o[e] + n[e]) for e in range(3)][::-1]
+        sl[2 - d] = slice(o[d] - f // 2, o[d] + n[d] + f // 2)
+        theta = _blocks(formula(leaf.data[tuple(sl)], h), f, dim).mean(axis=(1, 3, 5))
+        t = base.new_field("t", base.faces[d])
+        t.owned[...] = theta[tuple(slice(0, m) for m in base.faces[d].own_shape[::-1])]
+        t.update_ghosts()
+        np.testing.assert_array_equal(got[d], 1.0 / (t.data * 1000.0 + (1.0 - t.data) * 1.2))
+    w = base.new_field("w")
+    w.owned[...] = _blocks(formula(leaf.owned, h), f, dim).mean(axis=(1, 3, 5))
+    w.update_ghosts()
+    np.testing.assert_array_equal(water_fraction(base, leaf), w.data)
+    z = leaf.data.copy()
+    z.flat[4] = np.nan
+    for a in (z, z[..., 1:], z[0]):
+        np.testing.assert_array_equal(heaviside_water(a, h), formula(a, h))
