@@ -316,3 +316,20 @@ def test_a_restart_can_turn_the_conversion_on(tmp_path):
 
 if __name__ == "__main__":
     main(sys.argv[1], sys.argv[2])
+
+
+def test_a_fresh_start_with_levels_writes_its_first_frame(tmp_path):
+    """With grid.levels > 0 the conversion's checkpointed field pocket_class is a leaf field:
+    the first frame of a fresh start (which lists every leaf field) stopped the run with "a
+    stage writes the cell field(s) ['pocket_class'], not listed in the config's output
+    choices" before; it is a choice now, in frames only when named."""
+    out = tmp_path / "run"
+    run_hybrid(["pour", "--set", "grid.resolution=8", "--set", "grid.levels=1", "--set",
+                "conversion.enabled=true", "--steps", "1", "--frames", "1", "--quiet",
+                "--output", out], timeout=600)
+    from hybrid_mp.stack import h5py
+
+    with h5py().File(out / "frames" / "pour_00000.h5", "r") as f:
+        names = set()
+        f.visit(names.add)
+    assert not any("pocket_class" in n for n in names), names

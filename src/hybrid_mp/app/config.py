@@ -25,7 +25,11 @@ FLOW_MODELS = ("prescribed", "navier-stokes")
 # What frames can hold: the cell fields the stages write (phi_leaf: phi on the leaf grid when
 # grid.levels > 0) and the particle sets ("burst": the bubble stage's hand-over to the conversion
 # stage, taken every step, so at most an empty set). FrameOutput refuses an output not listed here.
-OUTPUT_FIELDS = ("rank", "phi", "refinement", "velocity", "pressure", "density", "phi_leaf")
+OUTPUT_FIELDS = ("rank", "phi", "refinement", "velocity", "pressure", "density", "phi_leaf",
+                 "pocket_class")
+# the conversion's cell classes at its last search (a leaf field with grid.levels > 0): in
+# frames only when named
+FRAME_FIELDS = OUTPUT_FIELDS[:-1]
 PARTICLE_SETS = ("markers", "escaped", "bubbles", "burst")
 
 
@@ -285,9 +289,10 @@ def base_schema():
                               low=0.0),
             "checkpoint_every": Param(0, "int", "checkpoint every K frames (0: only at the end)",
                                       low=0),
-            "fields": Param(list(OUTPUT_FIELDS), "strs", "cell fields the frames hold (those "
+            "fields": Param(list(FRAME_FIELDS), "strs", "cell fields the frames hold (those "
                             "the scene has; phi_leaf, phi at leaf resolution when grid.levels "
-                            "> 0, is the XDMF block 'leaf'); checkpoints hold everything",
+                            "> 0, is the XDMF block 'leaf'; pocket_class, the conversion's "
+                            "cell classes, only when named); checkpoints hold everything",
                             choices=OUTPUT_FIELDS),
             "particles": Param(["escaped", "bubbles"], "strs", "particle sets every frame "
                                "holds (those the scene has); checkpoints hold every set",
