@@ -42,6 +42,29 @@ def test_sharp_volume_of_a_ball_converges_at_second_order(dim):
     assert errors[1] < (2e-3 if dim == 2 else 1e-2), errors
 
 
+@pytest.mark.parametrize("dim", [2, 3])
+def test_dual_fraction_equals_every_box_through_the_simplices(dim):
+    """dual_air_fraction sends only the boxes the interface cuts through the simplices: the
+    result equals all boxes through them, bit for bit, on a field with whole-air, whole-water
+    and cut boxes (and zeros, which count as water)."""
+    from hybrid_mp.interface.phase import _KUHN
+
+    rng = np.random.default_rng(7)
+    shape = (1, 9, 11) if dim == 2 else (7, 9, 11)
+    a = np.round(rng.normal(size=shape) + np.linspace(-2, 2, shape[2]), 1)
+    own = (shape[2] - 1, shape[1] - 1, shape[0] - 1 if dim == 3 else 1)
+    got = dual_air_fraction(a, (0, 0, 0), own, dim)
+    nx, ny, nz = own
+    total = 0.0
+    for simplex in _KUHN[dim]:
+        s = np.sort(np.stack([a[dz:dz + nz, dy:dy + ny, dx:dx + nx] for dx, dy, dz in simplex],
+                             axis=-1), axis=-1)
+        total = total + _simplex_positive(s, dim)
+    want = total / len(_KUHN[dim])
+    assert np.array_equal(got, want)
+    assert (got == 1).any() and (got == 0).any() and ((got > 0) & (got < 1)).any()
+
+
 def test_parabola_vertex_of_a_flat_noisy_maximum():
     """Samples of a flat maximum with noise of the size of its flatness: the parabola's vertex
     is far nearer the true one than the largest sample, in time and value."""

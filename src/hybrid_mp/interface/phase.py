@@ -170,6 +170,7 @@ _KUHN = {
               (1, 1, 1))
              for p in ((0, 1, 2), (0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1, 0))),
 }
+_BOX_CORNERS = {dim: sorted({c for simplex in _KUHN[dim] for c in simplex}) for dim in _KUHN}
 
 
 def _simplex_positive(s, dim):
@@ -208,8 +209,15 @@ def dual_air_fraction(a, offset, own, dim):
         dx, dy, dz = c
         return a[oz + dz:oz + dz + nz, oy + dy:oy + dy + ny, ox + dx:ox + dx + nx]
 
+    # only the boxes the interface crosses need the simplices (most boxes are all air, 1, or
+    # all water, 0, which the simplices give exactly): at 128^3 every step paid ~1.7 s for them
+    air = [corner(c) > 0 for c in _BOX_CORNERS[dim]]
+    all_air, all_water = np.logical_and.reduce(air), ~np.logical_or.reduce(air)
+    out = all_air.astype(float)
+    cut = np.nonzero(~all_air & ~all_water)
     total = 0.0
     for simplex in _KUHN[dim]:
-        s = np.sort(np.stack([corner(c) for c in simplex], axis=-1), axis=-1)
+        s = np.sort(np.stack([corner(c)[cut] for c in simplex], axis=-1), axis=-1)
         total = total + _simplex_positive(s, dim)
-    return total / len(_KUHN[dim])
+    out[cut] = total / len(_KUHN[dim])
+    return out
