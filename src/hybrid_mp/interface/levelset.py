@@ -117,7 +117,8 @@ class LevelSet(Stage):
         self.reinit = Reinitializer(grid, band=self.band,
                                     order=self.config["levelset"]["reinit_order"])
         # interface cells: held, or their slope brought back to within 2% of 1 (reinit.py)
-        self.keep_interface = self.config["levelset"]["reinit_interface"] == "hold" or "rescale"
+        self.keep_interface = {"hold": True, "rescale": "rescale"}[
+            self.config["levelset"]["reinit_interface"]]
         if not restart:
             phi = self.interface.phi_leaf
             X, Y, Z = grid.coordinates(grid.cells)
