@@ -250,11 +250,12 @@ MPI_SCRIPT = textwrap.dedent("""
             a[sl] = v
         return a
 
-    for name, dim, res, periodic, boundary, method in [
-        ("closed2d", 2, 40, None, {}, "ghost-fluid"),
+    for name, dim, res, periodic, boundary, method, max_div in [
+        ("closed2d", 2, 40, None, {}, "ghost-fluid", 0.0),
         ("open3d", 3, 20, (True, False, False), {"z_upper": "open", "z_lower": "no-slip"},
-         "ghost-fluid"),
-        ("fraction3d", 3, 20, None, {"z_upper": "open"}, "fraction"),
+         "ghost-fluid", 0.0),
+        ("fraction3d", 3, 20, None, {"z_upper": "open"}, "fraction", 0.0),
+        ("maxdiv3d", 3, 20, None, {"z_upper": "open"}, "ghost-fluid", 1e-5),
     ]:
         g = Grid((1.0,) * dim, res, periodic=periodic)
         phi = g.new_field("phi")
@@ -269,7 +270,7 @@ MPI_SCRIPT = textwrap.dedent("""
             if dim == 3:
                 c.data[...] *= np.cos(Xf[2] + 0.5 * d)
         u.update_ghosts()
-        proj = Projection(g, boundary, rtol=1e-11)
+        proj = Projection(g, boundary, rtol=1e-11, max_div=max_div)
         stats = proj.project(u, face_coefficients(g, phi, 1000.0, 1.0, method), 0.01)
         p = gather(g, proj.pressure)
         vel = [gather(g, c) for c in u.components]
@@ -308,6 +309,16 @@ def test_one_and_two_ranks_agree(mpi_script, tmp_path):
             msg = (tmp_path / f"r{n}_fail{rank}.txt").read_text()
             assert "DIVERGED_ITS" in msg and "after 1 iterations" in msg, msg
     assert "closed2d" in out1 and "open3d" in out2
+    # max_div: both partitions meet the bound, stopping within one iteration of each other.
+    # Not at the same one: BoomerAMG's hierarchy depends on the partition, so even the rtol
+    # 1e-11 solves above differ by one (measured 20 / 21, 19 / 19, 19 / 20; max_div 9 / 10);
+    # within a run every rank takes the same decision (a split one would hang the solve).
+    rows = [dict((ln.split()[0], ln.split()[1:]) for ln in out.splitlines()) for out in (out1, out2)]
+    print("(iterations, max |div u|), 1 and 2 ranks:", rows)
+    its = [int(r["maxdiv3d"][0]) for r in rows]
+    assert abs(its[0] - its[1]) <= 1 and max(its) < int(rows[0]["open3d"][0])
+    for r in rows:
+        assert 0.01 * float(r["maxdiv3d"][1]) <= 1e-5  # dt = 0.01: dt |div u| <= max_div
     for name in ("closed2d", "open3d", "fraction3d"):
         p1, p2 = (np.load(tmp_path / f"r{n}_{name}_p.npy") for n in (1, 2))
         assert np.abs(p1).max() > 0
@@ -585,3 +596,33 @@ def test_divergence_tolerance_stops_at_the_divergence_asked_for():
     for tol in (1e-4, 1e-7):  # met, and stopped near it (measured 0.89 and 0.25 of tol)
         assert 0.1 * tol < out[tol][1] <= tol and out[tol][0] < out[0.0][0]
     assert out[1e-4][0] < out[1e-7][0]
+
+
+def test_max_div_stops_at_the_largest_divergence_asked_for():
+    """max_div bounds max |dt div u| after the projection (not an RMS: the largest cell, which
+    sits at the interface): with a negligible rtol the solve stops once that is met, near it
+    (a tighter bound leaves less and needs more iterations), and a second solve whose warm
+    start already meets it does neither AMG set-up nor iterations."""
+    g = _grid(3, 24)
+    beta = face_coefficients(g, _bubble_phi(g), RHO_W, RHO_A)
+    out = {}
+    for tol in (0.0, 1e-4, 1e-6, 1e-8):
+        proj = Projection(g, {}, rtol=1e-13, max_div=tol)
+        stats = proj.project(_random_velocity(g, 4), beta, DT)
+        again = proj.project(_random_velocity(g, 4), beta, DT)  # the same u*: warm start met
+        out[tol] = (stats["iterations"], stats["div_max"] * DT, again)
+    print("max_div: (iterations, max dt|div u|) "
+          + str({k: v[:2] for k, v in out.items()}))
+    for tol in (1e-4, 1e-6, 1e-8):  # met, near it (measured 0.70, 0.31, 0.35 of tol)
+        its, left, again = out[tol]
+        assert 0.05 * tol < left <= tol and its < out[0.0][0]
+        assert again["iterations"] == 0 and again["setup_s"] == 0 and not again["amg_rebuilt"]
+        assert again["div_max"] * DT <= tol
+    assert out[1e-4][0] < out[1e-6][0] < out[1e-8][0]
+    assert out[1e-4][1] > out[1e-6][1] > out[1e-8][1]
+
+
+@pytest.mark.parametrize("value", [-1e-4, float("nan")])
+def test_bad_max_div_is_a_usage_error(value):
+    with pytest.raises(UsageError, match="max_div"):
+        Projection(_grid(2, 16), {}, max_div=value)

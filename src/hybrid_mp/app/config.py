@@ -97,6 +97,11 @@ def base_schema():
             "div_tol": Param(0.0, "float", "also stop the pressure solve once the RMS over "
                              "the cells of dt * div u (the relative volume change per step) is "
                              "below this (0: off; the solve then stops at rtol only)", low=0.0),
+            "max_div": Param(0.0, "float", "also stop the pressure solve once the largest "
+                             "|dt * div u| over the cells (the relative volume change of a cell "
+                             "per step) is at most this, Basilisk's TOLERANCE test (0: off; the "
+                             "solve then stops at rtol only; a warm start that meets it skips the "
+                             "solve)", low=0.0),
             "amg_reuse": Param(0.0, "float", "keep the BoomerAMG hierarchy while a solve "
                                "needs at most this factor times the iterations of the last solve "
                                "on a fresh one, else rebuild it and continue (0: rebuild every "

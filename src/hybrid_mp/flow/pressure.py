@@ -52,6 +52,10 @@ Cheaper solves (both off by default, see docs/performance.md "Time step"):
   again. The iteration counts are global, so every rank takes the same decision.
 - div_tol > 0 also stops the solve once RMS(dt div u) over the cells is below div_tol (the
   residual of cell c is -(h^2 / dt) (div u_new)_c, so this is PETSc's absolute tolerance).
+- max_div > 0 also stops it once max over the cells of |dt div u_new| <= max_div, Basilisk's
+  test (navier-stokes/centered.h: poisson(..., tolerance = TOLERANCE / sq(dt)) on the maximum
+  residual): an infinity-norm bound on the true residual, h^2 max_div / dt^2 (`_MaxDivTest`).
+  A warm start that already meets it skips the AMG set-up and the solve (0 iterations).
 """
 
 import math
@@ -116,7 +120,7 @@ class Projection:
     """Variable-density pressure projection on `grid` with the given `boundary` dict."""
 
     def __init__(self, grid, boundary=None, prefix="pressure_", rtol=1e-8, tuned=True,
-                 inflow=None, amg_reuse=0.0, div_tol=0.0):
+                 inflow=None, amg_reuse=0.0, div_tol=0.0, max_div=0.0):
         PETSc = petsc()
         self.grid, self.prefix, self.rtol = grid, prefix, float(rtol)
         # The residual is -(h^2 / dt) div u_new on each cell: an absolute tolerance on it is
@@ -124,6 +128,10 @@ class Projection:
         if not div_tol >= 0:
             raise UsageError(f"div_tol = {div_tol!r}; allowed: a number >= 0 (0: off)")
         self.div_tol = float(div_tol)
+        if not max_div >= 0:
+            raise UsageError(f"max_div = {max_div!r}; allowed: a number >= 0 (0: off)")
+        self.max_div = float(max_div)
+        self._max_div_test = _MaxDivTest(self.max_div, float(np.prod(grid.n))) if max_div else None
         # Adaptive reuse of the AMG hierarchy (see _solve): a solve on the kept hierarchy may
         # take amg_reuse times the iterations of the last solve on a fresh one; 0: rebuild
         # for every solve.
@@ -170,6 +178,8 @@ class Projection:
             ksp.setFromOptions()
         except PETSc.Error as exc:
             raise UsageError(self._option_error(exc)) from None
+        if self._max_div_test is not None:
+            ksp.setConvergenceTest(self._max_div_test)
 
     # -- setup --------------------------------------------------------------------------------
     @staticmethod
@@ -400,9 +410,9 @@ class Projection:
         ksp = self.ksp
         if self.div_tol > 0:
             ksp.setTolerances(atol=self._divergence_atol(dt))
-        self._warm_start()
+        met = self._warm_start(dt)  # the warm start's residual norm if it needs no solve
         try:
-            setup_s, its, rebuilt = self._solve()
+            setup_s, its, rebuilt = (0.0, 0, False) if met is not None else self._solve()
         except PETSc.Error as exc:
             its = ksp.getIterationNumber()
             reason = ksp.getConvergedReason()
@@ -412,8 +422,8 @@ class Projection:
                     f"iterations ({_petsc_message(exc)})") from None
             raise UsageError(self._option_error(exc)) from None
         t3 = time.perf_counter()
-        reason = int(ksp.getConvergedReason())
-        res = float(ksp.getResidualNorm())
+        reason = int(ksp.getConvergedReason()) if met is None else _CONVERGED_ATOL
+        res = float(ksp.getResidualNorm()) if met is None else met
         if reason < 0:
             raise SolverError(
                 f"pressure solve (-{self.prefix}) did not converge: {reason_name(reason)} after "
@@ -497,16 +507,26 @@ class Projection:
         self.rebuilds += 1
         return setup_s, its + ksp.getIterationNumber(), True
 
-    def _warm_start(self):
-        """Start from the previous pressure unless it is a worse guess than zero."""
+    def _warm_start(self, dt):
+        """Start from the previous pressure unless it is a worse guess than zero. Returns the
+        residual's 2-norm if that guess already meets the max_div test (no solve needed),
+        else None."""
+        test = self._max_div_test
+        if test is not None:
+            test.start(self.grid.h, dt, self.ksp, self.b.norm())
         if self.x.norm() == 0.0:
-            return
+            return None
         r = self.b.duplicate()
         self.A.mult(self.x, r)
         r.aypx(-1.0, self.b)  # r = b - A x
-        if r.norm() >= self.b.norm():
+        rnorm = r.norm()
+        met = None
+        if rnorm >= self.b.norm():
             self.x.set(0.0)
+        elif test is not None and test.met(rnorm, r):
+            met = rnorm
         r.destroy()
+        return met
 
     def _correct(self, velocity, beta, dt):
         """u <- u - dt beta grad p on the owned faces that are not walls or inflow faces."""
@@ -556,9 +576,55 @@ class Projection:
                                      f"the projection has it {self.boundary[face]!r}: make it "
                                      "with grid.new_velocity(boundary=...)")
 
+class _MaxDivTest:
+    """KSP convergence test: PETSc's default (||r||_2 <= max(rtol ||b||, atol) with a
+    nonzero initial guess; divergence at dtol ||b|| or a NaN), or max_c |r_c| <= bound, the
+    residual's infinity norm, with bound = h^2 max_div / dt^2 (|r_c| = (h^2 / dt) |div u_c|).
+    The true residual b - A x (one mat-vec, KSPBuildResidual) is only formed once ||r||_2 <=
+    sqrt(N) bound, below which the maximum may meet the bound (||r||_inf >= ||r||_2 /
+    sqrt(N)). Norms are global, so every rank takes the same decision. Holds no PETSc object
+    and no projection (the KSP keeps it: no reference cycle through PETSc)."""
+
+    def __init__(self, max_div, cells):
+        self.max_div, self.root_n = max_div, math.sqrt(cells)
+        self.bound = self.ttol = self.dtol = math.inf
+
+    def start(self, h, dt, ksp, bnorm):
+        """The thresholds of the next solve (against ||b||, as PETSc's default test)."""
+        rtol, atol, dtol, _ = ksp.getTolerances()
+        self.bound = h * h * self.max_div / (dt * dt)
+        self.ttol, self.dtol = max(rtol * bnorm, atol), dtol * bnorm
+
+    def met(self, rnorm, r):
+        """Whether residual vector r (2-norm rnorm) meets the max_div bound."""
+        return rnorm <= self.root_n * self.bound and r.norm(_norm_inf()) <= self.bound
+
+    def __call__(self, ksp, its, rnorm):
+        if math.isnan(rnorm) or math.isinf(rnorm):
+            return _DIVERGED_NANORINF
+        if rnorm <= self.ttol:
+            return _CONVERGED_RTOL
+        if rnorm <= self.root_n * self.bound:
+            r = ksp.buildResidual()
+            done = self.met(rnorm, r)
+            r.destroy()
+            if done:
+                return _CONVERGED_ATOL
+        if its > 0 and rnorm >= self.dtol:
+            return _DIVERGED_DTOL
+        return _ITERATING
+
+
+def _norm_inf():
+    return petsc().NormType.NORM_INFINITY
+
+
 _DUMMY = np.zeros((1, 1, 1))
 BACKOFF_MAX = 64  # the longest run of fresh hierarchies between two tries of a kept one
 _DIVERGED_ITS = -3  # KSPConvergedReason (petsc4py calls it DIVERGED_MAX_IT)
+_ITERATING, _CONVERGED_RTOL, _CONVERGED_ATOL = 0, 2, 3
+_DIVERGED_DTOL, _DIVERGED_NANORINF = -4, -9
+
 
 
 def _mpi_max():
