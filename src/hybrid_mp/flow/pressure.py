@@ -43,7 +43,7 @@ option value raises UsageError; a solve that does not converge raises SolverErro
 ranks) naming PETSc's converged reason and the iteration count. Each solve starts from the
 previous pressure.
 
-Cheaper solves (both off by default, see docs/performance.md "Time step"):
+Cheaper solves (all off by default, see docs/performance.md "Time step"):
 - amg_reuse = g >= 1 keeps the BoomerAMG hierarchy for the next operators while it stays
   good: a solve on a kept hierarchy may take ceil(g n) iterations (n: the last solve begun on
   a fresh one); one that needs more is stopped there, the hierarchy rebuilt, and the solve
