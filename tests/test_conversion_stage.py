@@ -216,6 +216,36 @@ def test_pocket_to_bubbles_and_back_within_2_percent(tmp_path):
     assert abs(back - 1.0) < 0.02
 
 
+def test_a_written_cluster_is_what_the_reinitialisation_keeps(tmp_path):
+    """The CLUSTER written with eq. 14 (step 1) is redistanced before its iso-value is chosen
+    (conversion/stage.py `_redistance`): the level-set stage's reinitialisation, run on it
+    again, moves no value and leaves the pocket's air as written. Eq. 14's own field, far
+    steeper than a distance on the water side, was moved by up to 7.5 h and its pocket held
+    +74% of the air after that reinitialisation (bench/conversion_reinit_only.py)."""
+    from hybrid_mp import api
+    from hybrid_mp.interface.pockets import find_pockets
+
+    config = api.scene("pour", _parsed(CLUSTER))
+    with api.Run(config, tmp_path) as r:
+        conv = next(s for s in r.sim.stages if s.name == "conversion")
+        ls = next(s for s in r.sim.stages if s.name == "levelset")
+        r.advance(1)
+        fig = conv.figures()
+        assert fig["to_levelset"] == 1
+        phi = r.state.interface.phi_leaf
+        h = phi.grid.h
+        written = find_pockets(phi, conv.open_faces).table["volume"].sum()
+        before = phi.owned.copy()
+        ls.reinit_phi(phi)
+        after = find_pockets(phi, conv.open_faces).table["volume"].sum()
+        moved = float(np.abs(phi.owned - before).max()) / h
+    print(f"bubble air {fig['to_levelset_air']:.5e}, pocket after the write {written:.5e}, "
+          f"after a reinitialisation {after:.5e}; largest change {moved:.2e} h")
+    assert abs(written / fig["to_levelset_air"] - 1.0) < 0.01
+    assert abs(after / written - 1.0) < 1e-3
+    assert moved < 1e-3
+
+
 def test_a_cluster_at_the_surface_stays_sph(tmp_path):
     """The CLUSTER's bubbles born just under the surface (0.2-1.8 cells deep): their supports
     reach the open air's smeared band, where eq. 14 would blow the thin water above them away

@@ -19,7 +19,11 @@ Runs after the bubble stage, before the flow (conversion.enabled; needs bubbles.
    `conversion.to_levelset` leaf cells is written into phi_leaf with eq. 14
    (`transfer.write_clusters`: each cluster's iso-value bisected so the air added equals the
    cluster's air, all clusters in one call, one allreduce per iteration for all) and its
-   bubbles are removed. A cluster stays SPH this step (`refused`) when its
+   bubbles are removed. Each trial merge is first redistanced on its box (`_redistance`: the
+   level-set stage's reinitialisation, twice, on those cells only) and the air is measured
+   and written as that distance: eq. 14's field is far steeper than a distance on the water
+   side, and the next step's reinitialisation grew the test's cluster by +59% when it was
+   written as it was (docs/conversion.md). A cluster stays SPH this step (`refused`) when its
    kernel supports reach a cell of the open air or of its smeared band (pocket label OPEN):
    there eq. 14 turns the thin water between the cluster and the atmosphere into air and the
    new air joins the open air, which at the jet's foot of the 32^3 pour made 13 m/s air jets
@@ -27,10 +31,7 @@ Runs after the bubble stage, before the flow (conversion.enabled; needs bubbles.
    within 1% (its supports reach into air that is already there);
 5. writes the changed owned leaf cells through `Interface.set_phi` (ghosts, mask, clamp,
    restriction) and reseeds the markers in the changed cells and one cell around them
-   (`Interface.reseed`, particle level set only). Eq. 14's distance is first order; the
-   level-set stage reinitialises it in the next step (reinitialising here, before the flow,
-   was tried: keeping the interface cells it still changed the smeared air by +32% for the
-   test's cluster, so it would need its own volume correction);
+   (`Interface.reseed`, particle level set only);
 6. momentum: the air that leaves the SPH set carries P_in = sum rho_air a_p v_p (a_p the air of
    bubble p), the bubbles made from pockets carry P_out (their velocity is the grid's at their
    centre). The difference goes to the grid: the faces whose density the write changed (1/rho
@@ -113,12 +114,18 @@ from hybrid_mp.conversion.transfer import (
 from hybrid_mp.core.grid import FACES
 from hybrid_mp.core.profiling import log_event
 from hybrid_mp.core.simulation import Stage
+from hybrid_mp.interface.levelset import KEEP_INTERFACE
 from hybrid_mp.interface.phase import HALF_WIDTH, heaviside_water
 from hybrid_mp.interface.pockets import OPEN, WATER, equivalent_diameter, find_pockets
+from hybrid_mp.interface.reinit import Reinitializer
 from hybrid_mp.kernels.particles import sample_mac
 from hybrid_mp.particles.clusters import find_clusters
 
 KEEP = 0.01  # a cluster is written only if eq. 14 adds its air within this fraction
+# reinitialisations of a written merge (`_redistance`): after one, the interface cells it
+# rescaled are held by the next one, which still moved them 0.12 h (+0.17% of the test's
+# cluster's air); after two the next reinitialisation changes nothing (0.000 h)
+REDISTANCE_PASSES = 2
 BURST = "burst_bubbles"  # the hand-over the bubble stage puts its burst bubbles on
 # running sums kept in state.meta (so a restart continues them)
 TOTALS = ("created_air_total", "burst_air_total", "absorbed_air_total", "to_levelset_air_total",
@@ -155,6 +162,10 @@ class Conversion(Stage):
         self.r_max_cells = config["bubbles"]["radius_max"]
         self.open_faces = tuple(f for f in FACES if f in config["boundary"]
                                 and config["boundary"][f] == "open")
+        ls = config["levelset"]
+        self.reinit_args = (ls["reinit_band"] if ls["reinit_band"] > 0 else None,
+                            ls["reinit_order"],
+                            KEEP_INTERFACE[ls["reinit_interface"]])
         self._figures = {}
 
     # -- setup / restart -------------------------------------------------------------------
@@ -173,6 +184,9 @@ class Conversion(Stage):
         self.own_lo = np.array(lay.own_start[: g.dim], dtype=np.int64)
         self.own_hi = self.own_lo + np.array(lay.own_shape[: g.dim], dtype=np.int64)
         self.previous = self.leaf.new_field("pocket_class", lay)
+        band, order, self.keep_interface = self.reinit_args
+        self.reinit = Reinitializer(self.leaf, band=band, order=order)
+        self._scratch = None
         state.fields["pocket_class"] = self.previous
         state.rebuildable.add("pocket_class")  # restored() labels it again if a checkpoint lacks it
         if not restart:
@@ -268,7 +282,8 @@ class Conversion(Stage):
         written = [np.empty(0, np.int64)]
         if groups:
             written.append(write_clusters(work.block(), owned, self.leaf.local_origin(lay), h,
-                                          dim, groups, comm)[3])
+                                          dim, groups, comm,
+                                          redistance=self._redistance)[3])
         # 4. SPH -> level set: clusters that reached to_levelset
         removed, p_clusters, count, refused, cells = self._clusters_to_phi(work, owned, lay,
                                                                            labels)
@@ -384,7 +399,8 @@ class Conversion(Stage):
         groups = [(members["position"][t], members["radius"][t], self.support * members["radius"][t])
                   for t in takes]
         _, _, ok, cells = write_clusters(work.block(), owned, self.leaf.local_origin(lay), h, dim,
-                                         groups, comm, forbid=near_open, keep=KEEP)
+                                         groups, comm, forbid=near_open, keep=KEEP,
+                                         redistance=self._redistance)
         p = np.zeros(3)
         total = 0.0
         for take in (t for t, y in zip(takes, ok) if y):
@@ -472,6 +488,20 @@ class Conversion(Stage):
         vel.update_ghosts()
 
     # -- helpers ---------------------------------------------------------------------------
+    def _redistance(self, block, region):
+        """Collective: the cells of `region` (bool, the ghosted leaf block's shape) of `block`
+        redistanced in place by the level-set stage's reinitialisation (its band, order and
+        interface rule), restricted to them: eq. 14's merge becomes what the next step's
+        reinitialisation would make of it (`transfer.write_clusters`, `redistance`)."""
+        if self._scratch is None:
+            self._scratch = self.leaf.new_field("conversion_scratch", self.leaf.cells)
+        f = self._scratch
+        f.data[...] = block
+        mask = region.astype(np.uint8)
+        for _ in range(REDISTANCE_PASSES):
+            self.reinit.reinitialize(f, keep_interface=self.keep_interface, active=(1, mask))
+        block[region] = f.data[region]
+
     def _pockets(self):
         return find_pockets(self.iface.phi_leaf, self.open_faces)
 

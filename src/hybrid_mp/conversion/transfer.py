@@ -17,6 +17,8 @@ SPH -> level set, `bubbles_to_phi` (seed eq. 14):
    (1e-4 by default): the air added decreases monotonically as c grows. Bubbles packed
    denser than their own air (overlapping far more than SPH pressure lets them) cannot be
    matched: the air added as c -> 0 stays below the target and the returned `added` says so.
+   With `redistance` (the conversion stage passes the level set's reinitialisation) each
+   trial merge is redistanced before its air is measured, and that is what is written.
 Optionally `forbid` (bool, the ghosted block's shape; read on the owned cells): cells the
 cluster must not write into. If phi_temp > 0 reaches one of them on any rank, nothing is
 written and c, added are nan (the stage forbids the open air and its smeared band: eq. 14
@@ -81,7 +83,7 @@ def bubbles_to_phi(phi, owned, origin, h, dim, positions, radii, support, comm=N
 
 
 def write_clusters(phi, owned, origin, h, dim, clusters, comm=None, rtol=1e-4, iterations=100,
-                   forbid=None, keep=None):
+                   forbid=None, keep=None, redistance=None):
     """PETSc log event `write_clusters`. Eq. 14 for several clusters at once, written into `phi` (the ghosted block) in place,
     each with its own iso-value, as if written one after the other in the given order.
 
@@ -93,20 +95,35 @@ def write_clusters(phi, owned, origin, h, dim, clusters, comm=None, rtol=1e-4, i
     forbid test, one for the air they start from); a cluster whose box meets an earlier one's
     waits for a later round, so the result is that of the one-by-one order, bit for bit.
     Returns (c, added, written) arrays (one entry per cluster) and the flat indices (C order
-    of the owned block) of the owned cells whose value changed, possibly repeated."""
+    of the owned block) of the owned cells whose value changed, possibly repeated.
+
+    redistance (optional, collective): redistance(block, region) turns the ghosted block's
+    cells of `region` (bool, the block's shape) into the signed distance the level set's
+    reinitialisation makes of them, in place (ghosts too). Given, each trial iso-value's
+    merge is redistanced on its box widened by REDISTANCE_MARGIN cells before its air is
+    measured, and the redistanced box is what is written: the next reinitialisation then
+    finds a distance, not eq. 14's steep field, and leaves the air that was matched."""
     with log_event("write_clusters"):
         return _write_clusters(phi, owned, origin, h, dim, clusters, comm, rtol, iterations,
-                               forbid, keep)
+                               forbid, keep, redistance)
 
 
-def _write_clusters(phi, owned, origin, h, dim, clusters, comm, rtol, iterations, forbid, keep):
+# cells around a cluster's box that its redistancing may change (the smeared band, 1.5 h, of
+# a zero set near the box's edge, rounded up)
+REDISTANCE_MARGIN = 2
+
+
+def _write_clusters(phi, owned, origin, h, dim, clusters, comm, rtol, iterations, forbid, keep,
+                    redistance=None):
     n = len(clusters)
     c_all, got_all = np.full(n, math.nan), np.full(n, math.nan)
     written = np.zeros(n, dtype=bool)
     changed = [np.empty(0, np.int64)]
     own_shape = tuple(s.stop - s.start for s in owned)
-    for batch in _rounds(clusters, h, dim):
-        work = [_Splat(phi, owned, origin, h, dim, *clusters[j]) for j in batch]
+    margin = 0 if redistance is None else REDISTANCE_MARGIN
+    for batch in _rounds(clusters, h, dim, margin):
+        work = [_Splat(phi, owned, origin, h, dim, *clusters[j], margin=margin) for j in batch]
+        trial = None if redistance is None else _Redistanced(phi, work, redistance)
         k = len(work)
         high = np.zeros(2 * k)  # hit (forbid) flags, then the largest phi_temp
         for i, w in enumerate(work):
@@ -130,7 +147,10 @@ def _write_clusters(phi, owned, origin, h, dim, clusters, comm, rtol, iterations
             if not active.any():
                 break
             c[active] = np.sqrt(lo[active] * hi[active])
-            local = np.array([w.air(c[i]) if active[i] else 0.0 for i, w in enumerate(work)])
+            if trial is None:
+                local = np.array([w.air(c[i]) if active[i] else 0.0 for i, w in enumerate(work)])
+            else:
+                local = trial.air(c, active)
             g = _sum(comm, local) - base
             got[active] = g[active]
             done = active & (np.abs(g - target) <= rtol * target)
@@ -138,10 +158,17 @@ def _write_clusters(phi, owned, origin, h, dim, clusters, comm, rtol, iterations
             lo = np.where(more & (g > target), c, lo)
             hi = np.where(more & ~(g > target), c, hi)
             active = more
+            if trial is not None:  # a jump of the redistanced air (below): settle() goes on
+                active &= hi > lo * (1.0 + 1e-9)
+        if trial is not None:
+            got = trial.settle(c, got, target, base, live, comm, rtol, iterations)
         ok = ~hit if keep is None else ~hit & (np.abs(got - target) <= keep * target)
-        for i, w in enumerate(work):
-            if ok[i] and live[i]:
-                changed.append(w.write(phi, c[i], own_shape))
+        if trial is None:
+            for i, w in enumerate(work):
+                if ok[i] and live[i]:
+                    changed.append(w.write(phi, c[i], own_shape))
+        else:
+            changed.append(trial.write(ok & live, own_shape))
         c_all[batch], got_all[batch], written[batch] = c, got, ok
     return c_all, got_all, written, np.concatenate(changed)
 
@@ -150,14 +177,14 @@ class _Splat:
     """One cluster's eq. 14 on this rank: phi_temp on the box of cells around its supports
     (one cell of margin for the gradient), the distance to an iso-value and the merge."""
 
-    def __init__(self, phi, owned, origin, h, dim, positions, radii, support):
+    def __init__(self, phi, owned, origin, h, dim, positions, radii, support, margin=0):
         pos = np.ascontiguousarray(positions, dtype=float).reshape(-1, 3)
         radii = np.asarray(radii, dtype=float)
         support = np.ascontiguousarray(support, dtype=float)
         air = np.ascontiguousarray(bubble_air(radii, dim))
         self.target = float(air.sum())
         self.h, self.dim = h, dim
-        self.box, self.inner = _box(phi.shape, owned, origin, h, dim, pos, support)
+        self.box, self.inner = _box(phi.shape, owned, origin, h, dim, pos, support, margin)
         self.sub = phi[self.box].copy()
         self.temp = temp = np.zeros(self.sub.shape)
         if temp.size:
@@ -179,9 +206,10 @@ class _Splat:
         """This rank's smeared air in the box's owned cells with the iso-value c."""
         return air_volume(self.merged(c)[self.inner], self.h, self.dim)
 
-    def write(self, phi, c, own_shape):
-        """phi[box] = the merge at c; the flat owned indices of the owned cells it changed."""
-        new = self.merged(c)
+    def write(self, phi, c, own_shape, new=None):
+        """phi[box] = the merge at c (or `new`); the flat owned indices of the owned cells it
+        changed."""
+        new = self.merged(c) if new is None else new
         phi[self.box] = new
         moved = np.argwhere(new[self.inner] != self.sub[self.inner])
         if not len(moved):
@@ -190,7 +218,71 @@ class _Splat:
         return np.ravel_multi_index(tuple((moved + first).T), own_shape)
 
 
-def _rounds(clusters, h, dim):
+class _Redistanced:
+    """A round's clusters with their merges redistanced (write_clusters' `redistance`): one
+    scratch copy of the block, one collective redistance per trial for all the round's
+    clusters (their boxes share no cell)."""
+
+    def __init__(self, phi, work, redistance):
+        self.phi, self.work, self.redistance = phi, work, redistance
+        self.scratch = phi.copy()
+        self.region = np.zeros(phi.shape, dtype=bool)
+        for w in work:
+            self.region[w.box] = True
+
+    def _fill(self, c, which):
+        s = self.scratch
+        s[self.region] = self.phi[self.region]
+        for i, w in enumerate(self.work):
+            if which[i]:
+                s[w.box] = w.merged(c[i])
+        self.redistance(s, self.region)  # collective: every rank, every trial
+        return s
+
+    def air(self, c, which):
+        s = self._fill(c, which)
+        return np.array([air_volume(s[w.box][w.inner], w.h, w.dim) if which[i] else 0.0
+                         for i, w in enumerate(self.work)])
+
+    def settle(self, c, got, target, base, live, comm, rtol, iterations):
+        """Collective: the round's redistanced merges at their iso-values c, kept for write();
+        where that air is off the target by more than rtol, a constant shift of the
+        redistanced values over the kernels' reach, bisected in [-2 h, 2 h] (the air is
+        continuous in it). The redistanced air jumps where a cell changes sign: the cells
+        next to it become interface cells, which the reinitialisation holds or rescales
+        instead of sweeping (a 12-cell pocket's 6 bubbles missed 1% that way). Returns the
+        air added (reduced)."""
+        s = self._fill(c, live)
+        fields = [s[w.box].copy() if live[i] else None for i, w in enumerate(self.work)]
+        off = live & ~(np.abs(got - target) <= rtol * target)
+        h = self.work[0].h if self.work else 0.0
+        lo, hi = np.full(len(c), -2.0 * h), np.full(len(c), 2.0 * h)
+        shift = np.zeros(len(c))
+        for _ in range(iterations):  # off is the same on every rank (got is reduced)
+            if not off.any():
+                break
+            shift = np.where(off, 0.5 * (lo + hi), shift)
+            local = np.array([air_volume((fields[i] + shift[i] * w.reach)[w.inner], w.h, w.dim)
+                              if off[i] else 0.0 for i, w in enumerate(self.work)])
+            g = _sum(comm, local) - base
+            got = np.where(off, g, got)
+            more = off & ~(np.abs(g - target) <= rtol * target)
+            lo = np.where(more & (g < target), shift, lo)
+            hi = np.where(more & ~(g < target), shift, hi)
+            off = more
+        self.fields = [f if f is None else f + shift[i] * w.reach
+                       for i, (f, w) in enumerate(zip(fields, self.work))]
+        return got
+
+    def write(self, which, own_shape):
+        out = [np.empty(0, np.int64)]
+        for i, w in enumerate(self.work):
+            if which[i]:
+                out.append(w.write(self.phi, None, own_shape, self.fields[i]))
+        return np.concatenate(out)
+
+
+def _rounds(clusters, h, dim, margin=0):
     """The clusters (indices) in rounds of clusters whose boxes share no cell, each cluster
     in the round after the last one holding an earlier cluster it overlaps (the same on every
     rank: from the physical extents of the supports, widened by the boxes' cell margins)."""
@@ -202,8 +294,8 @@ def _rounds(clusters, h, dim):
         pos = np.asarray(pos, dtype=float).reshape(-1, 3)
         s = np.asarray(support, dtype=float)
         if len(pos):
-            lo[j] = (pos - s[:, None]).min(axis=0) - 3.0 * h
-            hi[j] = (pos + s[:, None]).max(axis=0) + 3.0 * h
+            lo[j] = (pos - s[:, None]).min(axis=0) - (3.0 + margin) * h
+            hi[j] = (pos + s[:, None]).max(axis=0) + (3.0 + margin) * h
     lo[:, dim:], hi[:, dim:] = 0.0, 0.0
     level = np.zeros(n, np.int64)
     for j in range(1, n):
@@ -212,9 +304,10 @@ def _rounds(clusters, h, dim):
     return [np.flatnonzero(level == r) for r in range(int(level.max()) + 1)]
 
 
-def _box(shape, owned, origin, h, dim, pos, support):
-    """The (z, y, x) slices of the block's cells within the bubbles' supports plus one cell,
-    and the owned part of that box relative to it (empty slices when no bubble is near)."""
+def _box(shape, owned, origin, h, dim, pos, support, margin=0):
+    """The (z, y, x) slices of the block's cells within the bubbles' supports plus one cell
+    (plus `margin` more), and the owned part of that box relative to it (empty slices when
+    no bubble is near)."""
     box, inner = [], []
     for a in range(3):
         d = 2 - a  # physical axis of numpy axis a
@@ -222,8 +315,8 @@ def _box(shape, owned, origin, h, dim, pos, support):
         if d >= dim or not len(pos):
             lo, hi = (0, n) if len(pos) else (0, 0)
         else:
-            lo = int(np.floor(((pos[:, d] - support).min() - origin[d]) / h)) - 1
-            hi = int(np.ceil(((pos[:, d] + support).max() - origin[d]) / h)) + 2
+            lo = int(np.floor(((pos[:, d] - support).min() - origin[d]) / h)) - 1 - margin
+            hi = int(np.ceil(((pos[:, d] + support).max() - origin[d]) / h)) + 2 + margin
             lo, hi = min(max(lo, 0), n), min(max(hi, 0), n)
             hi = max(hi, lo)
         box.append(slice(lo, hi))

@@ -34,6 +34,10 @@ from hybrid_mp.interface.interface import Interface
 from hybrid_mp.interface.reinit import Reinitializer
 
 
+# levelset.reinit_interface -> Reinitializer.reinitialize's keep_interface
+KEEP_INTERFACE = {"hold": True, "rescale": "rescale"}
+
+
 def inflow_phi(config, grid, X, t):
     """The level set of the water an inflow patch adds at time t (a short cylinder inside the
     patch, 2 h deep) at points X = (X, Y, Z) (broadcastable), or None when no inflow runs."""
@@ -117,8 +121,7 @@ class LevelSet(Stage):
         self.reinit = Reinitializer(grid, band=self.band,
                                     order=self.config["levelset"]["reinit_order"])
         # interface cells: held, or their slope brought back to within 2% of 1 (reinit.py)
-        self.keep_interface = {"hold": True, "rescale": "rescale"}[
-            self.config["levelset"]["reinit_interface"]]
+        self.keep_interface = KEEP_INTERFACE[self.config["levelset"]["reinit_interface"]]
         if not restart:
             phi = self.interface.phi_leaf
             X, Y, Z = grid.coordinates(grid.cells)
