@@ -225,12 +225,14 @@ class _Redistanced:
 
     def __init__(self, phi, work, redistance):
         self.phi, self.work, self.redistance = phi, work, redistance
-        self.scratch = phi.copy()
+        self.scratch = None  # made by the first trial (a round of refused clusters has none)
         self.region = np.zeros(phi.shape, dtype=bool)
         for w in work:
             self.region[w.box] = True
 
     def _fill(self, c, which):
+        if self.scratch is None:
+            self.scratch = self.phi.copy()
         s = self.scratch
         s[self.region] = self.phi[self.region]
         for i, w in enumerate(self.work):
@@ -252,6 +254,9 @@ class _Redistanced:
         next to it become interface cells, which the reinitialisation holds or rescales
         instead of sweeping (a 12-cell pocket's 6 bubbles missed 1% that way). Returns the
         air added (reduced)."""
+        self.fields = [None] * len(self.work)
+        if not live.any():  # (the same on every rank) refused clusters: nothing to redistance
+            return got
         s = self._fill(c, live)
         fields = [s[w.box].copy() if live[i] else None for i, w in enumerate(self.work)]
         off = live & ~(np.abs(got - target) <= rtol * target)
