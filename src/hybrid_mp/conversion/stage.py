@@ -280,10 +280,10 @@ class Conversion(Stage):
             groups.append((absorbed["position"][take], absorbed["radius"][take],
                            self.support * absorbed["radius"][take]))
         written = [np.empty(0, np.int64)]
-        if groups:
+        if groups:  # (the open air and its band are not redistanced: not this pocket's)
             written.append(write_clusters(work.block(), owned, self.leaf.local_origin(lay), h,
-                                          dim, groups, comm,
-                                          redistance=self._redistance)[3])
+                                          dim, groups, comm, redistance=self._redistance,
+                                          fixed=_near_open(labels, work.block().shape, owned))[3])
         # 4. SPH -> level set: clusters that reached to_levelset
         removed, p_clusters, count, refused, cells = self._clusters_to_phi(work, owned, lay,
                                                                            labels)
@@ -393,14 +393,13 @@ class Conversion(Stage):
         chosen = labels[equivalent_diameter(c_air, dim) >= d_min]
         if not len(chosen):
             return 0.0, np.zeros(3), 0, 0, np.empty(0, np.int64)
-        near_open = np.zeros(work.block().shape, dtype=bool)
-        near_open[owned] = pocket_labels == OPEN
+        near_open = _near_open(pocket_labels, work.block().shape, owned)
         takes = [members["label"] == label for label in chosen]
         groups = [(members["position"][t], members["radius"][t], self.support * members["radius"][t])
                   for t in takes]
         _, _, ok, cells = write_clusters(work.block(), owned, self.leaf.local_origin(lay), h, dim,
                                          groups, comm, forbid=near_open, keep=KEEP,
-                                         redistance=self._redistance)
+                                         redistance=self._redistance, fixed=near_open)
         p = np.zeros(3)
         total = 0.0
         for take in (t for t, y in zip(takes, ok) if y):
@@ -593,6 +592,14 @@ def _pocket_cells(labels, phi, pockets, dim, h):
     first = np.ones(len(near), dtype=bool)
     first[1:] = near[1:] != near[:-1]
     return np.concatenate([cells, near[first]]), np.concatenate([owner, near_owner[first]])
+
+
+def _near_open(labels, shape, owned):
+    """The ghosted block's cells (shape) whose owned label is OPEN (the open air and its
+    smeared band; ghosts False)."""
+    out = np.zeros(shape, dtype=bool)
+    out[owned] = labels == OPEN
+    return out
 
 
 def _classes(labels):

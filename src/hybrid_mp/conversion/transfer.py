@@ -83,7 +83,7 @@ def bubbles_to_phi(phi, owned, origin, h, dim, positions, radii, support, comm=N
 
 
 def write_clusters(phi, owned, origin, h, dim, clusters, comm=None, rtol=1e-4, iterations=100,
-                   forbid=None, keep=None, redistance=None):
+                   forbid=None, keep=None, redistance=None, fixed=None):
     """PETSc log event `write_clusters`. Eq. 14 for several clusters at once, written into `phi` (the ghosted block) in place,
     each with its own iso-value, as if written one after the other in the given order.
 
@@ -102,10 +102,12 @@ def write_clusters(phi, owned, origin, h, dim, clusters, comm=None, rtol=1e-4, i
     reinitialisation makes of them, in place (ghosts too). Given, each trial iso-value's
     merge is redistanced on its box widened by REDISTANCE_MARGIN cells before its air is
     measured, and the redistanced box is what is written: the next reinitialisation then
-    finds a distance, not eq. 14's steep field, and leaves the air that was matched."""
+    finds a distance, not eq. 14's steep field, and leaves the air that was matched.
+    fixed (optional, bool, the block's shape): cells the redistancing leaves as they are
+    (boundary data: the stage's open air and its band, whose interface is not the cluster's)."""
     with log_event("write_clusters"):
         return _write_clusters(phi, owned, origin, h, dim, clusters, comm, rtol, iterations,
-                               forbid, keep, redistance)
+                               forbid, keep, redistance, fixed)
 
 
 # cells around a cluster's box that its redistancing may change (the smeared band, 1.5 h, of
@@ -114,7 +116,7 @@ REDISTANCE_MARGIN = 2
 
 
 def _write_clusters(phi, owned, origin, h, dim, clusters, comm, rtol, iterations, forbid, keep,
-                    redistance=None):
+                    redistance=None, fixed=None):
     n = len(clusters)
     c_all, got_all = np.full(n, math.nan), np.full(n, math.nan)
     written = np.zeros(n, dtype=bool)
@@ -123,7 +125,7 @@ def _write_clusters(phi, owned, origin, h, dim, clusters, comm, rtol, iterations
     margin = 0 if redistance is None else REDISTANCE_MARGIN
     for batch in _rounds(clusters, h, dim, margin):
         work = [_Splat(phi, owned, origin, h, dim, *clusters[j], margin=margin) for j in batch]
-        trial = None if redistance is None else _Redistanced(phi, work, redistance)
+        trial = None if redistance is None else _Redistanced(phi, work, redistance, fixed)
         k = len(work)
         high = np.zeros(2 * k)  # hit (forbid) flags, then the largest phi_temp
         for i, w in enumerate(work):
@@ -223,12 +225,14 @@ class _Redistanced:
     scratch copy of the block, one collective redistance per trial for all the round's
     clusters (their boxes share no cell)."""
 
-    def __init__(self, phi, work, redistance):
+    def __init__(self, phi, work, redistance, fixed=None):
         self.phi, self.work, self.redistance = phi, work, redistance
         self.scratch = None  # made by the first trial (a round of refused clusters has none)
         self.region = np.zeros(phi.shape, dtype=bool)
         for w in work:
             self.region[w.box] = True
+        if fixed is not None:
+            self.region &= ~fixed
 
     def _fill(self, c, which):
         if self.scratch is None:
