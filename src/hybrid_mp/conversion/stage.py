@@ -20,8 +20,8 @@ Runs after the bubble stage, before the flow (conversion.enabled; needs bubbles.
    (`transfer.write_clusters`: each cluster's iso-value bisected so the air added equals the
    cluster's air, all clusters in one call, one allreduce per iteration for all) and its
    bubbles are removed. Each trial merge is first redistanced on its box (`_redistance`: the
-   level-set stage's reinitialisation, twice, on those cells only) and the air is measured
-   and written as that distance: eq. 14's field is far steeper than a distance on the water
+   level-set stage's reinitialisation, twice, on those cells only, the open air and its
+   band left as they are) and the air is measured and written as that distance: eq. 14's field is far steeper than a distance on the water
    side, and the next step's reinitialisation grew the test's cluster by +59% when it was
    written as it was (docs/conversion.md). A cluster stays SPH this step (`refused`) when its
    kernel supports reach a cell of the open air or of its smeared band (pocket label OPEN):
