@@ -67,7 +67,7 @@ def test_implicit_is_stable_far_above_the_explicit_limit():
     assert blow > 1.0
 
 
-def bubble_case(scheme, dt_factor, res=32, rtol=1e-12, seed=0, boundary=None):
+def bubble_case(scheme, dt_factor, res=32, rtol=1e-12, seed=0, boundary=None, matrix="sbaij"):
     """Variable mu and rho (a bubble, 10:1 in both, smeared over 3 cells), walls, a random
     velocity: the increment of one viscous step of dt_factor x the explicit limit."""
     boundary = boundary or {"x_lower": "free-slip", "x_upper": "free-slip",
@@ -88,7 +88,7 @@ def bubble_case(scheme, dt_factor, res=32, rtol=1e-12, seed=0, boundary=None):
         c.data[...] = np.sin(3 * Xf + d) * np.cos(2 * Yf - d) + 0.3 * np.sin(11 * Xf * Yf)
     vel.update_ghosts()
     before = [c.owned.copy() for c in vel.components]
-    visc = Viscosity(g, boundary, scheme=scheme, rtol=rtol)
+    visc = Viscosity(g, boundary, scheme=scheme, rtol=rtol, matrix=matrix)
     dt = dt_factor * explicit_limit(g.h, 2, 0.01)
     visc.apply(vel, mu, inv_rho, dt)
     return g, vel, [c.owned - b for c, b in zip(vel.components, before)], visc
@@ -107,8 +107,9 @@ def test_implicit_increment_matches_explicit_for_small_steps():
 
 
 def test_implicit_operator_is_symmetric_with_walls():
-    """CG needs R - dt S symmetric: x . A y == y . A x for random vectors (walls, no-slip)."""
-    _, _, _, visc = bubble_case("implicit", 10.0)
+    """CG needs R - dt S symmetric: x . A y == y . A x for random vectors (walls, no-slip;
+    the full matrix: sbaij is symmetric by construction)."""
+    _, _, _, visc = bubble_case("implicit", 10.0, matrix="aij")
     x, y = visc.A.createVecs()
     ax, ay = visc.A.createVecs()
     rng = np.random.default_rng(1)
@@ -161,28 +162,39 @@ OPERATOR_CASES = {
 }
 
 
-def assembled_operator_error(case):
-    """max |A x - matrix-free (R - dt S) x| / max |A x| for a random x, random mu and rho;
+def assembled_operator_error(case, matrix="sbaij"):
+    """max |A x - matrix-free (R - dt S) x| / max |A x| for a random x, random mu and rho,
+    and max |A x - A^T x| / max |A x| (with aij: whether the operator is symmetric, what
+    sbaij's storage assumes);
     the matrix is assembled twice, first for other values (a step's values overwrite the
-    last step's in the matrix's own arrays)."""
+    last step's in the matrix's own arrays). mu's ghosts are refreshed and dt is the same on
+    every rank, as in a run: only then is the operator symmetric (SBAIJ stores the upper
+    triangle, so a ghost that is not its cell's value would show here)."""
     size, res, periodic, boundary, prescribed = OPERATOR_CASES[case]
     g = Grid(size, res, periodic=periodic)
     rng = np.random.default_rng(3 + g.comm.rank)
-    visc = Viscosity(g, boundary, prescribed, scheme="implicit")
+    same = np.random.default_rng(7)  # dt is every rank's (else the operator is not symmetric)
+    visc = Viscosity(g, boundary, prescribed, scheme="implicit", matrix=matrix)
+    field = g.new_field("mu")
     for _ in range(2):
-        mu = rng.uniform(1.0, 10.0, g.cells.array_shape)
+        field.owned[...] = rng.uniform(1.0, 10.0, field.owned.shape)
+        field.update_ghosts()
+        mu = field.data
         inv_rho = [1.0 / rng.uniform(100.0, 1000.0, g.faces[d].array_shape)
                    for d in range(g.dim)]
-        dt = rng.uniform(1.0, 5.0) * explicit_limit(g.h, g.dim, 0.1)
+        dt = same.uniform(1.0, 5.0) * explicit_limit(g.h, g.dim, 0.1)
         visc._assemble(mu, inv_rho, dt)
     x, y = visc.A.createVecs()
     x.getArray()[...] = rng.standard_normal(x.getLocalSize())
     visc.A.mult(x, y)
+    yt = y.duplicate()
+    visc.A.multTranspose(x, yt)
     ref = matrix_free_product(visc, g.new_velocity(boundary=boundary, prescribed=prescribed),
                               x, mu, inv_rho, dt)
     err = g.comm.allreduce(float(np.abs(y.getArray() - ref).max()), op=_max())
+    asym = g.comm.allreduce(float(np.abs(y.getArray() - yt.getArray()).max()), op=_max())
     scale = g.comm.allreduce(float(np.abs(ref).max()), op=_max())
-    return err / scale
+    return err / scale, asym / scale
 
 
 def _max():
@@ -191,11 +203,13 @@ def _max():
     return MPI.MAX
 
 
+@pytest.mark.parametrize("matrix", ["sbaij", "aij"])
 @pytest.mark.parametrize("case", sorted(OPERATOR_CASES))
-def test_assembled_matrix_is_the_matrix_free_operator(case):
-    err = assembled_operator_error(case)
-    print(f"{case}: max |A x - (R - dt S) x| / max |A x| = {err:.2e}")
-    assert err < 1e-14
+def test_assembled_matrix_is_the_matrix_free_operator(case, matrix):
+    err, asym = assembled_operator_error(case, matrix)
+    print(f"{case}, {matrix}: max |A x - (R - dt S) x| / max |A x| = {err:.2e}, "
+          f"max |A x - A^T x| / max |A x| = {asym:.2e}")
+    assert err < 1e-14 and asym < 1e-14
 
 
 def test_assembled_matrix_without_reaching_petscs_arrays(monkeypatch):
@@ -205,9 +219,10 @@ def test_assembled_matrix_without_reaching_petscs_arrays(monkeypatch):
 
     monkeypatch.setattr(aij, "_LIB", [None])
     for case in sorted(OPERATOR_CASES):
-        err = assembled_operator_error(case)
-        print(f"{case} (setValuesCSR): {err:.2e}")
-        assert err < 1e-14
+        for matrix in ("sbaij", "aij"):
+            err, asym = assembled_operator_error(case, matrix)
+            print(f"{case}, {matrix} (setValuesCSR): {err:.2e}, asymmetry {asym:.2e}")
+            assert err < 1e-14 and asym < 1e-14
 
 
 OPERATOR_SCRIPT = textwrap.dedent("""
@@ -217,9 +232,10 @@ OPERATOR_SCRIPT = textwrap.dedent("""
     init_petsc([])
     from test_viscosity import assembled_operator_error
     for case in ("2d", "3d"):
-        err = assembled_operator_error(case)
-        print(case, err)
-        assert err < 1e-14, (case, err)
+        for matrix in ("sbaij", "aij"):
+            err, asym = assembled_operator_error(case, matrix)
+            print(case, matrix, err, asym)
+            assert err < 1e-14 and asym < 1e-14, (case, matrix, err, asym)
 """)
 
 

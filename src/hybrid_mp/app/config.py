@@ -16,6 +16,7 @@ from hybrid_mp.core.advection import SCHEMES
 from hybrid_mp.core.grid import FACES
 from hybrid_mp.errors import UsageError
 from hybrid_mp.flow.surface_tension import METHODS as SURFACE_TENSION_METHODS
+from hybrid_mp.flow.viscosity import MATRICES as VISCOSITY_MATRICES
 from hybrid_mp.flow.viscosity import SCHEMES as VISCOSITY_SCHEMES
 from hybrid_mp.interface.phase import METHODS as FACE_DENSITY_METHODS
 from hybrid_mp.particles.coupling import COUPLINGS
@@ -109,6 +110,10 @@ def base_schema():
                             choices=VISCOSITY_SCHEMES),
             "rtol": Param(1e-8, "float", "relative tolerance of the implicit viscous solve",
                           low=0.0, high=0.1, low_open=True),
+            "matrix": Param("sbaij", "str", "storage of the implicit step's assembled "
+                            "operator: sbaij (symmetric, its upper triangle: half the memory) "
+                            "or aij (every entry; for -viscosity_pc_type choices that need "
+                            "it, e.g. hypre or gamg)", choices=VISCOSITY_MATRICES),
             "mu_blend": Param("arithmetic", "str", "viscosity of the cells across the "
                               "interface from the water indicator: arithmetic, harmonic, or "
                               "sharp (the phase holding at least half the cell)",

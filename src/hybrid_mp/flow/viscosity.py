@@ -19,12 +19,16 @@
   mirror ghosts (their signs included) enter as the matrix-free product saw them. The
   preconditioner is PETSc's SOR, a symmetric Gauss-Seidel sweep per rank (block Jacobi over
   the ranks), which CG can use; on the 64^3 bubble it needs 8 iterations where Jacobi needs 22
-  (docs/performance.md); any -viscosity_pc_type that takes an AIJ matrix works. KSP options prefix `viscosity_` (e.g.
+  (docs/performance.md); any -viscosity_pc_type that takes the matrix works. KSP options prefix `viscosity_` (e.g.
   -viscosity_ksp_monitor); the convergence test uses the unpreconditioned residual
   relative to ||dt S(u)||, the first guess is the explicit increment. Backward Euler's error
   is first order in dt, as the explicit form's; the same scheme as Popinet's Basilisk
   `viscosity.h` (backward Euler for the full stress with variable mu, solved there by
   multigrid).
+  `matrix`: "sbaij" (default) stores only the upper triangle (PETSc SBAIJ, block size 1: about
+  half the memory of "aij"); its SOR is the same local symmetric sweep. "aij" stores every
+  entry, for preconditioners that need it (hypre, gamg). The symmetry SBAIJ assumes holds
+  when mu's ghosts hold their cells' values and dt is every rank's, as in a run.
 """
 
 import time
@@ -38,6 +42,7 @@ from hybrid_mp.kernels.stress import add_viscous_stress, stress_rows
 from hybrid_mp.stack import petsc
 
 SCHEMES = ("explicit", "implicit")
+MATRICES = ("sbaij", "aij")  # the assembled operator: symmetric (upper triangle) or full
 
 
 def explicit_limit(h, dim, nu_max):
@@ -47,10 +52,13 @@ def explicit_limit(h, dim, nu_max):
 
 class Viscosity:
     def __init__(self, grid, boundary, prescribed=(), scheme="explicit", rtol=1e-8,
-                 prefix="viscosity_"):
+                 prefix="viscosity_", matrix="sbaij"):
         if scheme not in SCHEMES:
             raise UsageError(f"viscosity scheme {scheme!r}; allowed: {', '.join(SCHEMES)}")
+        if matrix not in MATRICES:
+            raise UsageError(f"viscosity matrix {matrix!r}; allowed: {', '.join(MATRICES)}")
         self.grid, self.scheme, self.rtol, self.prefix = grid, scheme, float(rtol), prefix
+        self.upper = matrix == "sbaij"
         self.rest = [interior_faces(grid, d) for d in range(grid.dim)]
         self.stats = {"iterations": 0}
         if scheme == "implicit":
@@ -149,7 +157,7 @@ class Viscosity:
         for d in range(g.dim):
             stress_rows(d, *self.codes, mu, inv_rho[d], self.own[d], self.rest[d], g.dim,
                         dt / g.h**2, row0 + self.offsets[d], self.offsets[d], pos, indptr,
-                        cols, vd, vo, c0, c1, *self.scratch)
+                        cols, vd, vo, c0, c1, self.upper, *self.scratch)
         return pos
 
     def _assemble(self, mu, inv_rho, dt):
@@ -165,10 +173,16 @@ class Viscosity:
             indptr = np.zeros(n + 1, dtype=PETSc.IntType)
             cols = np.zeros(width * n, dtype=PETSc.IntType)
             p, nd, _ = self._rows(mu, inv_rho, dt, indptr, cols, none_f, none_f)
-            self.A = PETSc.Mat().createAIJ([(n, PETSc.DECIDE), (n, PETSc.DECIDE)],
-                                           csr=(indptr, cols[:p]), comm=self.grid.comm)
+            sizes, comm = [(n, PETSc.DECIDE), (n, PETSc.DECIDE)], self.grid.comm
+            if self.upper:
+                self.A = PETSc.Mat().createSBAIJ(sizes, 1, csr=(indptr, cols[:p]), comm=comm)
+            else:
+                self.A = PETSc.Mat().createAIJ(sizes, csr=(indptr, cols[:p]), comm=comm)
             self.A.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
-            self.values = AIJValues(self.A, int(nd))
+            off = None
+            if self.A.getType() == "mpisbaij":
+                off = off_block(indptr, cols[:p], self.x.getOwnershipRange())
+            self.values = AIJValues(self.A, int(nd), off)
             if not self.values.available:
                 self.csr = (indptr, cols[:p].copy(), np.zeros(p))
             del indptr, cols
@@ -223,6 +237,18 @@ class Viscosity:
             vel[d].owned[...] += x
         self.stats = {"iterations": int(its), "solve_s": time.perf_counter() - t0}
         return self.stats
+
+
+def off_block(indptr, cols, own):
+    """(global rows, indptr, global columns) of the entries of CSR (indptr, cols) whose
+    column is not in this rank's range own = (c0, c1): an MPISBAIJ matrix's off-diagonal
+    block, whose values `core.aij` sets through petsc4py."""
+    c0, c1 = own
+    off = (cols < c0) | (cols >= c1)
+    counts = np.add.reduceat(off, indptr[:-1]) if len(off) else np.zeros(0, dtype=int)
+    counts[np.diff(indptr) == 0] = 0  # reduceat gives an empty row its next entry
+    keep = np.flatnonzero(counts)
+    return c0 + keep, np.concatenate([[0], np.cumsum(counts[keep])]), cols[off]
 
 
 def interior_faces(g, d):

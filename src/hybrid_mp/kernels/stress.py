@@ -61,7 +61,7 @@ def _push(ce, cv, n, code, coef):
 
 @kernel
 def stress_rows(d, eu, ev, ew, mu, inv_rho, own, rest, dim, c, row0, r0, pos, indptr, cols,
-                vd, vo, c0, c1, ce, cv):
+                vd, vo, c0, c1, upper, ce, cv):
     """The rows of R - c S (S the stress of `add_viscous_stress`, R = diag(rho)) for the owned
     faces of component d, in CSR, for the implicit step's matrix.
 
@@ -79,7 +79,9 @@ def stress_rows(d, eu, ev, ew, mu, inv_rho, own, rest, dim, c, row0, r0, pos, in
     here. The pattern (when cols is not empty): indptr[r0 + 1:] and cols from pos[0]. The
     values (when vd is not empty): an entry whose column is in [c0, c1) (this rank's) goes to
     vd, the others to vo, each in order: the value arrays of PETSc's diagonal and
-    off-diagonal blocks (`core.aij`)."""
+    off-diagonal blocks (`core.aij`). upper: only the entries whose column is at least the row
+    (the upper triangle with the diagonal, what a symmetric SBAIJ matrix stores; the diagonal
+    is then each row's first entry, as SBAIJ wants it)."""
     comps = (eu, ev, ew)
     E = comps[d]
     st = ((1, 0, 0), (0, 1, 0), (0, 0, 1))  # unit offsets (x, y, z) per axis
@@ -166,6 +168,8 @@ def stress_rows(d, eu, ev, ew, mu, inv_rho, own, rest, dim, c, row0, r0, pos, in
                     while s < n and ce[s] == col:
                         val -= c * cv[s]
                         s += 1
+                    if upper and col < row:
+                        continue
                     if pattern:
                         cols[p] = col
                     p += 1
