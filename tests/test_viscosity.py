@@ -67,7 +67,8 @@ def test_implicit_is_stable_far_above_the_explicit_limit():
     assert blow > 1.0
 
 
-def bubble_case(scheme, dt_factor, res=32, rtol=1e-12, seed=0, boundary=None, matrix="sbaij"):
+def bubble_case(scheme, dt_factor, res=32, rtol=1e-12, seed=0, boundary=None, matrix="sbaij",
+                tol=0.0):
     """Variable mu and rho (a bubble, 10:1 in both, smeared over 3 cells), walls, a random
     velocity: the increment of one viscous step of dt_factor x the explicit limit."""
     boundary = boundary or {"x_lower": "free-slip", "x_upper": "free-slip",
@@ -88,7 +89,7 @@ def bubble_case(scheme, dt_factor, res=32, rtol=1e-12, seed=0, boundary=None, ma
         c.data[...] = np.sin(3 * Xf + d) * np.cos(2 * Yf - d) + 0.3 * np.sin(11 * Xf * Yf)
     vel.update_ghosts()
     before = [c.owned.copy() for c in vel.components]
-    visc = Viscosity(g, boundary, scheme=scheme, rtol=rtol, matrix=matrix)
+    visc = Viscosity(g, boundary, scheme=scheme, rtol=rtol, matrix=matrix, tol=tol)
     dt = dt_factor * explicit_limit(g.h, 2, 0.01)
     visc.apply(vel, mu, inv_rho, dt)
     return g, vel, [c.owned - b for c, b in zip(vel.components, before)], visc
@@ -122,6 +123,31 @@ def test_implicit_operator_is_symmetric_with_walls():
     assert abs(a - b) < 1e-12 * abs(a)
     assert x.dot(ax) > 0
 
+
+def velocity_residual(visc):
+    """max over the faces of |b - A x| / rho for the last solve's increment x: the
+    velocity's residual in velocity units (viscosity.tol's measure)."""
+    r = visc.b.duplicate()
+    visc.A.mult(visc.x, r)
+    r.aypx(-1.0, visc.b)
+    return float(np.abs(r.getArray() * visc.inv_rho.getArray()).max())
+
+
+@pytest.mark.parametrize("tol", [1e-3, 1e-6])
+def test_tol_stops_at_the_velocity_residual_in_the_max_norm(tol):
+    """viscosity.tol: the solve stops once max |r| / rho <= tol, before rtol = 1e-12 would,
+    and a tighter tol takes more iterations; the increment is the tight solve's to within
+    what tol allows (|A^-1 r| <= |r| / rho_min here, since A >= R)."""
+    _, _, tight, ref = bubble_case("implicit", 20.0, rtol=1e-12)
+    _, _, loose, visc = bubble_case("implicit", 20.0, rtol=1e-12, tol=tol)
+    worst = velocity_residual(visc)
+    its, its_ref = visc.stats["iterations"], ref.stats["iterations"]
+    diff = max(np.abs(a - b).max() for a, b in zip(loose, tight))
+    print(f"tol {tol:g}: {its} iterations (rtol 1e-12: {its_ref}), max |r| / rho = "
+          f"{worst:.2e}, max |du - du(rtol 1e-12)| = {diff:.2e}")
+    assert worst <= tol
+    assert 1 <= its < its_ref
+    assert diff <= 100 * tol  # ||A^-1 R||_inf is not 1, but far below 100 on this grid
 
 def matrix_free_product(visc, vel, x, mu, inv_rho, dt):
     """y = (R - dt S) x by the stress kernel itself (what the assembled matrix must equal): x

@@ -110,6 +110,10 @@ def base_schema():
                             choices=VISCOSITY_SCHEMES),
             "rtol": Param(1e-8, "float", "relative tolerance of the implicit viscous solve",
                           low=0.0, high=0.1, low_open=True),
+            "tol": Param(0.0, "float", "also stop the implicit viscous solve once the "
+                         "velocity's residual, max over the faces of |rho (u_new - u) - dt "
+                         "S(u_new)| / rho, is at most this (m/s; Basilisk's viscous "
+                         "TOLERANCE; 0: off, the solve then stops at rtol only)", low=0.0),
             "matrix": Param("sbaij", "str", "storage of the implicit step's assembled "
                             "operator: sbaij (symmetric, its upper triangle: half the memory) "
                             "or aij (every entry; for -viscosity_pc_type choices that need "

@@ -90,7 +90,7 @@ class TwoPhaseFlow(Stage):
         self._rest = {d: interior_faces(g, d) for d in range(g.dim)}
         v = self.config["viscosity"]
         self.viscosity = Viscosity(g, self.boundary, prescribed, v["scheme"], v["rtol"],
-                                   matrix=v["matrix"])
+                                   matrix=v["matrix"], tol=v["tol"])
         self._figures = {k: math.nan for k in ("iterations", "residual", "div_max", "setup_s",
                                                "solve_s", "amg_rebuilt", "kinetic_energy",
                                                "viscous_iterations", "momentum_faces")}

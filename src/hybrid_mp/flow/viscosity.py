@@ -52,12 +52,15 @@ def explicit_limit(h, dim, nu_max):
 
 class Viscosity:
     def __init__(self, grid, boundary, prescribed=(), scheme="explicit", rtol=1e-8,
-                 prefix="viscosity_", matrix="sbaij"):
+                 prefix="viscosity_", matrix="sbaij", tol=0.0):
         if scheme not in SCHEMES:
             raise UsageError(f"viscosity scheme {scheme!r}; allowed: {', '.join(SCHEMES)}")
         if matrix not in MATRICES:
             raise UsageError(f"viscosity matrix {matrix!r}; allowed: {', '.join(MATRICES)}")
+        if not tol >= 0:
+            raise UsageError(f"viscosity tol = {tol!r}; allowed: a number >= 0 (0: off)")
         self.grid, self.scheme, self.rtol, self.prefix = grid, scheme, float(rtol), prefix
+        self.tol = float(tol)
         self.upper = matrix == "sbaij"
         self.rest = [interior_faces(grid, d) for d in range(grid.dim)]
         self.stats = {"iterations": 0}
@@ -119,6 +122,9 @@ class Viscosity:
                 opts.setValue(self.prefix + key, value)
         ksp.setTolerances(rtol=self.rtol, max_it=10000)
         ksp.setInitialGuessNonzero(True)
+        if self.tol > 0:
+            self.inv_rho, self.r = self.x.duplicate(), self.x.duplicate()
+            ksp.setConvergenceTest(self._converged)
         try:
             ksp.setFromOptions()
         except PETSc.Error as exc:
@@ -195,6 +201,43 @@ class Viscosity:
             self.A.setValuesCSR(indptr, cols, vals)
         self.A.assemble()
 
+    def _residual_bounds(self, inv_rho):
+        """For the max-norm test: fill the vector of 1/rho; return the bounds on ||r||_2
+        between which the test needs the residual itself ((rho_min tol: below it every
+        |r_i| / rho_i <= tol), (sqrt(N) rho_max tol: above it some |r_i| / rho_i > tol))."""
+        from mpi4py import MPI
+
+        for d, w in enumerate(self._split(self.inv_rho)):
+            w[...] = inv_rho[d][self.grid.faces[d].owned]
+        a = self.inv_rho.getArray(readonly=True)
+        comm = self.grid.comm
+        inv_max = comm.allreduce(float(a.max(initial=0.0)), op=MPI.MAX)
+        inv_min = -comm.allreduce(-float(a.min(initial=np.inf)), op=MPI.MAX)
+        return self.tol / inv_max, np.sqrt(self.x.getSize()) * self.tol / inv_min
+
+    def _converged(self, ksp, its, rnorm):
+        """Stop once max_i |r_i| / rho_i <= tol (the residual of rho (u_new - u) = dt S(u_new)
+        divided by rho: the velocity's, in velocity units, in the max norm, as Basilisk's
+        viscous multigrid measures it against TOLERANCE) after at least one iteration, or
+        at rtol (||r|| <= rtol ||b||, PETSc's test); the true residual is computed only when
+        ||r||_2 cannot decide."""
+        PETSc = petsc()
+        if its == 0:
+            self._rtol_norm = self.rtol * self.b.norm()
+        if rnorm <= self._rtol_norm:
+            return PETSc.KSP.ConvergedReason.CONVERGED_RTOL
+        if its == 0 or rnorm > self._bounds[1]:
+            return PETSc.KSP.ConvergedReason.ITERATING
+        if rnorm > self._bounds[0]:
+            from mpi4py import MPI
+
+            ksp.buildResidual(self.r)
+            r = self.r.getArray(readonly=True) * self.inv_rho.getArray(readonly=True)
+            worst = self.grid.comm.allreduce(float(np.abs(r).max(initial=0.0)), op=MPI.MAX)
+            if worst > self.tol:
+                return PETSc.KSP.ConvergedReason.ITERATING
+        return PETSc.KSP.ConvergedReason.CONVERGED_ATOL
+
     def _split(self, vec, readonly=False):
         """Per component the owned face block (z, y, x) viewing the local part of `vec`."""
         a = vec.getArray(readonly=readonly)
@@ -220,6 +263,8 @@ class Viscosity:
             own = g.faces[d].owned
             b[...] = out[own]
             x[...] = out[own] * inv_rho[d][own]
+        if self.tol > 0:
+            self._bounds = self._residual_bounds(inv_rho)
         try:
             ksp.solve(self.b, self.x)
         except PETSc.Error as exc:
