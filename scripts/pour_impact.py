@@ -16,7 +16,9 @@ its fall from the inflow plane y_in, plus the potential energy the water as a wh
 up at most (from the initial pool of depth d0 to a flat pool of depth d(t) = V(t) / A over
 the floor area A). Without dissipation the kinetic energy stays below it; beyond it is made
 by the scheme. "water in / patch" is the level set's volume gain over what the inflow patch
-lets in (pi r^2 v per second while it runs): above 1, water enters elsewhere.
+lets in (pi r^2 v per second while it runs): above 1, water enters elsewhere; "rate / patch"
+is the slope of the volume over t in [0.05, 0.2] (least squares; the jet falling, free of
+the first steps' offset) over pi r^2 v.
 
 --where N: per run, the N smallest steps after t = 0.2 with the face that set them (the
 flow's `umax_*` diagnostics: the fastest face's velocity, axis, centre, face density and
@@ -67,7 +69,10 @@ def figures(d, cfg, until):
     t_in = np.clip(t, inflow.get("t_start", 0.0), inflow.get("t_stop", np.inf)) - inflow.get("t_start", 0.0)
     patch = np.pi * inflow["radius"] ** 2 * v * t_in
     j = int(np.flatnonzero(keep)[-1])
+    fall = keep & (t >= 0.05) & (t <= 0.2)
+    rate = np.polyfit(t[fall], vol[fall], 1)[0] if fall.sum() > 1 else np.nan
     return {"water in / patch": float((vol[j] - vol[0]) / patch[j]) if patch[j] > 0 else np.nan,
+            "rate / patch": float(rate / (np.pi * inflow["radius"] ** 2 * v)),
             "steps": int(keep.sum()), "wall s": float(np.nansum(d["wall_step"][keep])),
             "dt falling": before, "min dt after": smallest, "ratio": before / smallest,
             "t(min dt)": float(t[after][np.argmin(dt[after])]) if after.any() else np.nan,
@@ -86,15 +91,16 @@ def main():
     until = a.until if a.until is not None else min(d["time"][-1] for d, _ in data)
     print(f"up to t = {until:.4f}")
     print("| run | steps | wall s | dt falling | min dt after 0.2 | ratio | at t | max KE J | "
-          "max KE - bound J | at t | bound there J | KE / bound at the end J | water in / patch |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "max KE - bound J | at t | bound there J | KE / bound at the end J | water in / patch | "
+          "rate / patch |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for run, (d, cfg) in zip(a.runs, data):
         x = figures(d, cfg, until)
         print(f"| {os.path.basename(run.rstrip('/'))} | {x['steps']} | {x['wall s']:.0f} | "
               f"{x['dt falling']:.2e} | {x['min dt after']:.2e} | {x['ratio']:.1f} | "
               f"{x['t(min dt)']:.3f} | {x['max KE']:.2f} | {x['max KE - bound']:+.2f} | "
               f"{x['at t']:.3f} | {x['bound there']:.2f} | {x['KE end']:.2f} / "
-              f"{x['bound end']:.2f} | {x['water in / patch']:.3f} |")
+              f"{x['bound end']:.2f} | {x['water in / patch']:.3f} | {x['rate / patch']:.3f} |")
     if a.where:
         for run, (d, cfg) in zip(a.runs, data):
             where(run, d, until, a.where)

@@ -174,3 +174,31 @@ def test_inflow_fills_the_box_through_the_patch(tmp_path):
     print(f"wall pour: water volume {water:.3e} after t = {sim.state.time:.3f}; "
           f"inflow rate x time = {expected:.3e}")
     assert 0.3 * expected < water < 3 * expected
+
+
+@pytest.mark.parametrize("density", ["ghost-fluid", "fraction"])
+def test_inflow_takes_in_the_patch_volume_flux(tmp_path, density):
+    """The water the level set gains while the pour's jet falls is what the patch's faces let
+    in (speed x their area x time): water enters only across the patch (levelset.InflowColumn).
+    The refilled 2 h deep cylinder it replaced turned what the jet's sides drew in into water:
+    1.6x the patch's water with pressure.density = "fraction" (docs/validation.md)."""
+    from hybrid_mp.app import driver
+
+    sim = driver.simulation("pour", tmp_path, sets=["grid.resolution=32", "bubbles.enabled=false",
+                                                    f"pressure.density={density}"])
+    level_set = sim.stages[0]
+    flow = next(s for s in sim.stages if s.name == "flow")
+    g = sim.state.grid
+    sim.start()
+    sim.advance(3)  # past the first steps (the patch's faces start at rest)
+    v0, t0 = level_set.figures()["volume"], sim.state.time
+    sim.advance(27)
+    v1, t1 = level_set.figures()["volume"], sim.state.time
+    sim.finish(True)
+    inflow = sim.state.config["inflow"]
+    faces = g.comm.allreduce(int(flow.projection.inflow[inflow["face"]].sum()))
+    expected = inflow["speed"] * faces * g.h ** 2 * (t1 - t0)
+    ratio = (v1 - v0) / expected
+    print(f"{density}: water gained {v1 - v0:.4e} m^3 over t = {t0:.4f} .. {t1:.4f}, the patch's "
+          f"{faces} faces let in {expected:.4e}: ratio {ratio:.4f}")
+    assert abs(ratio - 1) < 0.03

@@ -157,7 +157,8 @@ class Advector:
             )
         pair = self._temps[key]
         for t in pair:
-            t.bc = field.bc  # ghosts are mirrored with the advected field's own rule
+            t.bc = field.bc  # ghosts are mirrored with the advected field's own rule,
+            t.fixed_ghosts = field.fixed_ghosts  # and its boundary data (an inflow's water)
         return pair
 
     def _kept(self, shape):

@@ -252,6 +252,9 @@ class Field:
     - "even": mirror (Neumann); "odd": negated mirror, and points on the wall itself are zero;
     - "copy": constant extension of the last point inside (points on the wall are kept).
     Points on the wall (normal faces) are mirrored about the wall, cells about the wall face.
+    `fixed_ghosts` (None, or (flat indices into `data`, values)): ghosts beyond a wall that
+    hold boundary data a stage prescribes instead (the water an inflow patch feeds), written
+    after the rule on every refresh.
     """
 
     RULES = ("even", "odd", "copy")
@@ -259,6 +262,7 @@ class Field:
     def __init__(self, grid, layout, name, bc="even"):
         self.grid, self.layout, self.name = grid, layout, name
         self.bc = bc
+        self.fixed_ghosts = None
         self.local = layout.da.createLocalVec()
         self.data = self.local.getArray().reshape(layout.array_shape)
         self.data[...] = 0.0
@@ -291,6 +295,9 @@ class Field:
         None = all)."""
         for ax, (dst, src, sign) in self._wall_planes(depth or self.grid.wall_depth):
             _ghosts.fill_planes(self.data, ax, dst, src, sign)
+        if self.fixed_ghosts is not None:
+            index, values = self.fixed_ghosts
+            self.data.reshape(-1)[index] = values
 
     def _wall_planes(self, depth):
         """The wall-mirror plane copies per numpy axis, in order: (axis, (dst, src, sign)),

@@ -2,8 +2,8 @@
 
 Reads `velocity`; creates `state.interface` (`interface.Interface`: phi, phi_leaf, the leaf grid
 and the mask) and advances it: writes `phi` (cell-centred, phi <= 0 water). Each step advects phi with the
-configured scheme, adds the water of an inflow patch (a short cylinder of water inside the
-patch while the inflow runs) and, every `levelset.reinit_every` steps, reinitialises phi by
+configured scheme, takes the water of an inflow patch in across its face (the ghost cells
+beyond the patch hold the water column it feeds, `InflowColumn`) and, every `levelset.reinit_every` steps, reinitialises phi by
 fast sweeping.
 Reports the volume (area in 2D) of phi <= 0 relative to the initial one.
 
@@ -34,17 +34,94 @@ from hybrid_mp.interface.interface import Interface
 from hybrid_mp.interface.reinit import Reinitializer
 
 
-def inflow_phi(config, grid, X, t):
-    """The level set of the water an inflow patch adds at time t (a short cylinder inside the
-    patch, 2 h deep) at points X = (X, Y, Z) (broadcastable), or None when no inflow runs."""
-    inflow = config["inflow"]
-    if inflow["face"] == "none" or not inflow["t_start"] <= t <= inflow["t_stop"]:
-        return None
-    d = "xyz".index(inflow["face"][0])
-    wall = grid.origin[d] + (0.0 if inflow["face"].endswith("lower") else grid.size[d])
-    depth = np.abs(X[d] - wall) - 2.0 * grid.h
-    r = np.sqrt(sum((X[e] - inflow["center"][e]) ** 2 for e in range(grid.dim) if e != d))
-    return np.maximum(r - inflow["radius"], depth)
+class InflowColumn:
+    """The water an inflow patch feeds, as the level set's boundary data: a column of water
+    beyond the patch's face (the patch's radius, on its axis). While the inflow runs, the
+    ghost cells beyond the face within REACH cells of the patch hold the signed distance of
+    that column joined to the water inside (`Field.fixed_ghosts`, `set_ghosts`), so water
+    comes in only by the advection across the face, where the flow prescribes the patch's
+    velocity: the patch's volume flux. Inside the domain (`apply`), the rows within REACH
+    cells of the face take min(phi, their distance to the column), which is > 0 there (no
+    cell becomes water) and keeps phi a distance beside the ghost water for the mask and the
+    reinitialisation. (The 2 h deep cylinder refilled with water every step that this
+    replaces turned whatever the jet's sides drew into it into water: docs/validation.md,
+    "The pour's jet impact".)"""
+
+    REACH = 3  # cells: the ghost layers and interior rows it writes, and its lateral margin
+
+    def __init__(self, config, fields):
+        """fields: the level set the stage advances first (phi_leaf), then any other field
+        of it that needs the boundary data in its ghosts (phi with grid.levels > 0)."""
+        self.inflow = inflow = config["inflow"]
+        self.on = (inflow["t_start"], inflow["t_stop"])
+        self._ghosts, self._inside = [], None
+        d = "xyz".index(inflow["face"][0])
+        for n, field in enumerate(fields):
+            g, lay = field.grid, field.layout
+            s, r = np.broadcast_arrays(*self._axial(g, g.coordinates(lay)))
+            R, reach = inflow["radius"], self.REACH * g.h
+            near = r <= R + reach
+            ghost = np.flatnonzero(near & (s > 0))
+            # the row inside the face below each ghost cell (same position along the face)
+            index = list(np.unravel_index(ghost, s.shape))
+            index[2 - d][...] = (lay.global_shape[d] - 1 - lay.ghost_start[d]
+                                 if inflow["face"].endswith("upper") else -lay.ghost_start[d])
+            edge = np.ravel_multi_index(tuple(index), s.shape)
+            rs, ss = r.reshape(-1)[ghost], s.reshape(-1)[ghost]
+            self._ghosts.append((field, ghost, edge, rs, ss, g.h))
+            if n == 0:  # the field the level set advances: its owned rows beside the face
+                own = np.zeros(s.shape, dtype=bool)
+                own[lay.owned] = True
+                rows = own & near & (s >= -reach)
+                dist = np.sqrt(np.maximum(r - R, 0.0) ** 2 + s ** 2)  # to the column, s < 0
+                self._inside = (field, np.flatnonzero(rows), dist[rows].copy())
+
+    def running(self, t):
+        return self.on[0] <= t <= self.on[1]
+
+    def apply(self, t):
+        """Before a step ending at t: the rows beside the face lowered to their distance to
+        the column, then `set_ghosts(t)`. Collective."""
+        if self.running(t):
+            field, index, dist = self._inside
+            flat = field.data.reshape(-1)
+            flat[index] = np.minimum(flat[index], dist)
+        return self.set_ghosts(t)
+
+    def set_ghosts(self, t):
+        """While the inflow runs at t, the ghosts beyond the patch hold the distance of the
+        column joined to the water inside: r - R beside the patch; within it -min(R - r, s +
+        depth), s the ghost's distance beyond the face and depth = max(0, h/2 - phi) how far
+        the water reaches in from the face (phi of the row inside, taken as a distance along
+        the axis: a jet through the face gives the side's R - r, an empty domain the face's
+        s). Held until the next call (mirrors once the inflow stopped); ghosts refreshed.
+        Collective. Whether the inflow runs."""
+        on = self.running(t)
+        R = self.inflow["radius"]
+        for field, ghost, edge, r, s, h in self._ghosts:
+            field.fixed_ghosts = None
+            field.update_ghosts()  # the row inside, and mirrors where nothing is fixed
+            if on:
+                depth = np.maximum(0.0, 0.5 * h - field.data.reshape(-1)[edge])
+                value = np.where(r <= R, -np.minimum(R - r, s + depth), r - R)
+                field.fixed_ghosts = (ghost, value)
+                field.fill_wall_ghosts()
+        return on
+
+    def _axial(self, g, X):
+        """(distance beyond the face, > 0 outside the domain; distance from the patch's axis)
+        of points X = (X, Y, Z)."""
+        face = self.inflow["face"]
+        d, upper = "xyz".index(face[0]), face.endswith("upper")
+        wall = g.origin[d] + (g.n[d] * g.h if upper else 0.0)
+        s = (X[d] - wall) * (1.0 if upper else -1.0)
+        r = np.sqrt(sum((X[e] - self.inflow["center"][e]) ** 2 for e in range(g.dim) if e != d))
+        return s, r
+
+    def entrance(self, g, X):
+        """Whether points X = (X, Y, Z) are within the patch's radius and 2 h of its face."""
+        s, r = self._axial(g, X)
+        return (r <= self.inflow["radius"]) & (s >= -2.0 * g.h)
 
 
 class LevelSet(Stage):
@@ -119,6 +196,12 @@ class LevelSet(Stage):
         # interface cells: held, or their slope brought back to within 2% of 1 (reinit.py)
         self.keep_interface = {"hold": True, "rescale": "rescale"}[
             self.config["levelset"]["reinit_interface"]]
+        self.inflow = None
+        if self.config["inflow"]["face"] != "none":
+            fields = [self.interface.phi_leaf]
+            if self.refinement is not None:
+                fields.append(self.interface.phi)
+            self.inflow = InflowColumn(self.config, fields)
         if not restart:
             phi = self.interface.phi_leaf
             X, Y, Z = grid.coordinates(grid.cells)
@@ -132,33 +215,39 @@ class LevelSet(Stage):
             self.interface.update_mask()
             self.interface.finish()
             state.meta["initial_volume"] = self.interface.water_volume()
+        self.inflow_ghosts(state.time)
         self._figures = self._measure(state)
+
+    def restored(self, state):
+        """After a restart: the inflow's ghosts as the run had them at the restored time
+        (before the flow rebuilds its face densities from phi)."""
+        self.inflow_ghosts(state.time)
 
     def step(self, state, dt):
         phi = self.interface.phi_leaf
+        self.apply_inflow(state.time + dt)
         self.interface.update_mask()
         self.advect_phi(state, phi, dt)
-        self._add_inflow_water(state, state.time + dt)
         reinit = self.reinit_every and (state.step + 1) % self.reinit_every == 0
         if reinit:
             # Advected phi is near a distance; rescaling its interface cells every step
             # would drift the interface (see reinit.py), so they keep their values.
             self.reinit_phi(phi)
         self.interface.finish()
+        self.inflow_ghosts(state.time + dt)
         self._figures = self._measure(state)
         self._figures["reinit"] = int(bool(reinit))
 
-    def _add_inflow_water(self, state, t):
-        g, phi = self.grid, self.interface.phi_leaf
-        X = g.coordinates(g.cells)
-        water = inflow_phi(self.config, state.grid, X, t)
-        if water is not None:
-            np.minimum(phi.data, water, out=phi.data)
-            if self.refinement is None and self.band_mask is not None:
-                # the uniform grid's band mask was built before this water came in: rebuild
-                # it, or the clamp of `finish` would take the water outside the old band away
-                self.interface.update_mask()
-        return water is not None
+    def apply_inflow(self, t):
+        """The inflow's boundary data for the step ending at t (`InflowColumn`), before the
+        mask is rebuilt (it covers the rows the column lowered). Whether the inflow runs."""
+        return self.inflow is not None and self.inflow.apply(t)
+
+    def inflow_ghosts(self, t):
+        """At the end of a step: the inflow's ghosts from the new phi (what the flow reads,
+        and what a restart rebuilds)."""
+        if self.inflow is not None:
+            self.inflow.set_ghosts(t)
 
     def _measure(self, state):
         vol = self.interface.water_volume()

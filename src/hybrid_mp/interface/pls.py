@@ -10,7 +10,8 @@ in the base velocity. Markers are a `particles.Particles` set named "markers" wi
 
 1. advect phi (the configured advection scheme) and the markers (midpoint RK2 in the MAC
    velocity, `Particles.advect(migrate=True)`: markers cross rank boundaries there);
-   inflow water is added and air markers inside it dropped;
+   an inflow patch's water comes in across its face (`levelset.InflowColumn`, set before
+   the advection) and air markers in its entrance are dropped;
 2. correct phi with the escaped markers (sign * phi(x_p) < -radius): every escaped marker
    gives phi_p = sign (r_p - |x - x_p|) at the cell centres of its interpolation stencil,
    phi+ = max(phi, phi_p) over air markers, phi- = min(phi, phi_p) over water markers, and
@@ -63,7 +64,7 @@ import time
 import numpy as np
 
 from hybrid_mp.errors import SolverError
-from hybrid_mp.interface.levelset import LevelSet, inflow_phi
+from hybrid_mp.interface.levelset import LevelSet
 from hybrid_mp.io.frames import ParticleSet
 from hybrid_mp.kernels import pls as K
 from hybrid_mp.particles.container import Particles
@@ -152,14 +153,14 @@ class ParticleLevelSet(LevelSet):
         g, phi, vel = self.grid, self.interface.phi_leaf, state.velocity
         t_new = state.time + dt
         clock = _Clock()
+        inflow = self.apply_inflow(t_new)
         self.interface.update_mask()
         self.advect_phi(state, phi, dt)
         clock("advect_phi")
         self.markers.advect(vel, dt, migrate=True)
         clock("advect_markers")
-        if self._add_inflow_water(state, t_new):
-            phi.update_ghosts()
-            self._drop_air_in_inflow(state.grid, t_new)
+        if inflow:
+            self._drop_air_in_inflow(state.grid)
         # other ranks' markers near the block (none on one rank without periodic axes)
         ghosts = self.markers.ghosts(2.0 * g.h) if g.petsc_ghosts else None
         reinit = self.reinit_every and (state.step + 1) % self.reinit_every == 0
@@ -184,6 +185,7 @@ class ParticleLevelSet(LevelSet):
                                                       self.mask)
         clock("reseed")
         self.interface.finish()
+        self.inflow_ghosts(t_new)
         self.timings = clock.seconds
         self._counts.update(corrected=corrected, escaped_air=n_air, escaped_water=n_water,
                             seeded=seeded, deleted=deleted)
@@ -283,12 +285,13 @@ class ParticleLevelSet(LevelSet):
             m.remove(out)
         return int(n_air), int(n_water)
 
-    def _drop_air_in_inflow(self, g, t):
+    def _drop_air_in_inflow(self, g):
+        """Air markers in the patch's entrance (its radius, 2 h from the face) are dropped:
+        the water coming in there holds no air."""
         m = self.markers
-        pos = m.positions
-        water = inflow_phi(self.config, g, (pos[:, 0], pos[:, 1], pos[:, 2]), t)
-        if water is not None and m.count:
-            m.remove((water <= 0) & (m["sign"] > 0))
+        if m.count:
+            pos = m.positions
+            m.remove(self.inflow.entrance(g, (pos[:, 0], pos[:, 1], pos[:, 2])) & (m["sign"] > 0))
 
     def _reseed(self, state, step):
         """Delete markers outside the band or beyond the per-cell count; fill band cells."""
