@@ -78,3 +78,18 @@ def test_run_output_opens_in_vtk_xdmf_reader(tmp_path):
     assert phi0[30, 20 - 5] < 0 < phi0[5, 5]  # inside the disk beside the slot; a far corner
     assert phi0[25, 20] > 0  # in the slot
     assert np.abs(cells["velocity"][:, 2]).max() == 0
+
+
+def test_pour_restart_equals_the_uninterrupted_run(tmp_path):
+    """The inflow's ghost water (levelset.InflowColumn) is rebuilt from the restored phi."""
+    args = ["pour", "--set", "grid.resolution=16", "--set", "bubbles.enabled=false",
+            "--t-end", "0.15", "--frames", "3", "--quiet"]
+    full, part = tmp_path / "full", tmp_path / "part"
+    run_hybrid([*args, "--output", full])
+    run_hybrid([*args, "--output", part, "--checkpoint-every", "1", "--steps", "5"])
+    run_hybrid(["--restart", part, "--quiet"])
+    (phi_a, meta_a), (phi_b, meta_b) = final_fields(full), final_fields(part)
+    assert meta_a["step"] == meta_b["step"] > 5
+    diff = np.abs(phi_a["phi"] - phi_b["phi"]).max()
+    print(f"pour restart: max |phi(uninterrupted) - phi(restarted)| = {diff:.3e}")
+    assert diff <= 1e-12
