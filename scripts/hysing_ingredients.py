@@ -3,6 +3,7 @@
     python scripts/hysing_ingredients.py --cells 40 baseline mu-harmonic ...
     python scripts/hysing_ingredients.py --list
     python scripts/hysing_ingredients.py --scene rising-bubble-3d --cells 32 baseline ...
+    python scripts/hysing_ingredients.py --cells 80 --windows baseline   # no run: t(u_max)'s fits
 
 Each variant runs in its own process (the variants patch module functions for the diagnosis
 only; the ones worth keeping became scene keys). Prints one markdown row per variant: the
@@ -104,6 +105,14 @@ def _patch_dt(factor):
     Flow.max_dt = lambda self, state: factor * orig(self, state)
 
 
+def _patch_slope_tolerance(tau):
+    """levelset.reinit_interface = "rescale": hold interface cells whose central |grad phi| is
+    within tau of 1 (Reinitializer.SLOPE_TOLERANCE, 0.02), rescale the others to 1 +- tau."""
+    from hybrid_mp.interface.reinit import Reinitializer
+
+    Reinitializer.SLOPE_TOLERANCE = tau
+
+
 # The references the percentages are against: Hysing et al.'s case 1, Adelsberger et al.'s
 REFERENCES = {"rising-bubble": HYSING[1], "rising-bubble-3d": ADELSBERGER}
 
@@ -121,9 +130,54 @@ VARIANTS = {
     "flow-hw-2.5": ("flow Heaviside half-width 2.5 cells", [], lambda: _half_width_flow(2.5)),
     "probe-hw-0.5": ("probe indicator half-width 0.5 cells (was 1.5)", [], lambda: _half_width_probe(0.5)),
     "dt-half": ("every step half as long", [], lambda: _patch_dt(0.5)),
+    "rescale-tol-0.01": ("rescaled slope held within 1% of 1 (was 2%)", [],
+                         lambda: _patch_slope_tolerance(0.01)),
+    "rescale-tol-0.05": ("rescaled slope held within 5% of 1 (was 2%)", [],
+                         lambda: _patch_slope_tolerance(0.05)),
     "plain-levelset": ("plain level set, no markers", ["levelset.method=plain"], None),
     "advect-sl": ("semi-Lagrangian advection (phi and velocity)", ["advection.scheme=semi-lagrangian"], None),
 }
+
+
+def _outdir(name, cells, extra, scene):
+    tag = "".join("+" + x.split(".", 1)[-1] for x in extra)
+    return os.path.join("output", "ingredients", scene, f"{name}{tag}-h{cells}")
+
+
+# --windows: the half-widths (time) of the parabolas through the rise velocity's maximum, and
+# the window whose spread of the curve says how flat the maximum is
+WINDOWS = (0.02, 0.05, 0.1, 0.2, 0.3)
+FLAT = 0.02
+
+
+def windows(name, cells, extra, scene):
+    """How well the time of the maximum rise velocity is defined, from a finished run's
+    diagnostics: the sampled time, the parabola's vertex over each of WINDOWS, the spread
+    (max - min) of the curve within +-FLAT of the sampled maximum, relative to u_max, and the
+    curve's noise (relative to u_max) with the time it moves the maximum by (relative to the
+    reference time)."""
+    from hybrid_mp.validation import parabola_extremum, read_diagnostics
+
+    d = read_diagnostics(_outdir(name, cells, extra, scene))
+    t, ref = d["time"], REFERENCES[scene]["t_u_max"]
+    for suffix in ("", "_sharp"):
+        v = d["bubble.rise_velocity" + suffix]
+        i = int(np.nanargmax(v))
+        near = np.abs(t - t[i]) <= FLAT
+        cols = [f"{t[i]:.4f} ({100 * (t[i] - ref) / ref:+.2f}%)"]
+        for w in WINDOWS:
+            tw = parabola_extremum(t, v, i, w)[0]
+            cols.append(f"{tw:.4f} ({100 * (tw - ref) / ref:+.2f}%)")
+        spread = (v[near].max() - v[near].min()) / v[i]
+        # the curve's step-to-step noise: its residual from a quartic over +-0.1, and the time
+        # by which noise of that size moves the maximum of a parabola of the curve's curvature
+        win = np.abs(t - t[i]) <= 0.1
+        noise = np.std(v[win] - np.polyval(np.polyfit(t[win] - t[i], v[win], 4), t[win] - t[i]))
+        c2 = np.polyfit(t[win] - t[i], v[win], 2)[0]
+        shift = np.sqrt(noise / abs(c2))
+        print(f"| {' '.join([name] + extra)} | 1/{cells} | {'sharp' if suffix else 'smeared'} | "
+              + " | ".join(cols) + f" | {100 * spread:.3f}% | {100 * noise / v[i]:.4f}% | "
+              f"{100 * shift / ref:.2f}% | {d['dt'][i]:.2e} |", flush=True)
 
 
 def run_one(name, cells, extra, scene):
@@ -135,8 +189,7 @@ def run_one(name, cells, extra, scene):
     _, sets, patch = VARIANTS[name]
     if patch:
         patch()
-    tag = "".join("+" + x.split(".", 1)[-1] for x in extra)
-    outdir = os.path.join("output", "ingredients", scene, f"{name}{tag}-h{cells}")
+    outdir = _outdir(name, cells, extra, scene)
     # both scenes' boxes are 2 long in y: grid.resolution (cells along y) is 2 / h
     sim, wall = v.run_case(scene, [f"grid.resolution={2 * cells}"] + sets + extra, outdir)
     if sim.state.grid.comm.rank == 0:
@@ -161,6 +214,9 @@ def main():
     p.add_argument("--set", dest="sets", action="append", default=[])
     p.add_argument("--one", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--list", action="store_true")
+    p.add_argument("--windows", action="store_true",
+                   help="no run: the time of u_max from finished runs' diagnostics, fitted "
+                        "over several windows, and the curve's spread around it")
     a = p.parse_args()
     if a.list:
         for k, (doc, _, _) in VARIANTS.items():
@@ -168,6 +224,13 @@ def main():
         return
     if a.one:
         return run_one(a.variants[0], a.cells, a.sets, a.scene)
+    if a.windows:
+        print("| variant | h | measure | sampled | " + " | ".join(f"parabola +-{w:g}" for w in WINDOWS)
+              + f" | spread within +-{FLAT:g} | noise | time it moves | dt there |")
+        print("|---" * (8 + len(WINDOWS)) + "|")
+        for name in a.variants or list(VARIANTS):
+            windows(name, a.cells, a.sets, a.scene)
+        return
     ref = REFERENCES[a.scene]
     print("| variant | h | measure | u_max | t(u_max) | y_c(3) | circ_min | t(circ_min) | "
           "air at t = 0.9, 1.8, 3 | steps | wall s |")
