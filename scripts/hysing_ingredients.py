@@ -155,7 +155,7 @@ def windows(name, cells, extra, scene):
     diagnostics: the sampled time, the parabola's vertex over each of WINDOWS, the spread
     (max - min) of the curve within +-FLAT of the sampled maximum, relative to u_max, and the
     curve's noise (relative to u_max) with the time it moves the maximum by (relative to the
-    reference time)."""
+    reference time), and how far below u_max the curve is at the reference time."""
     from hybrid_mp.validation import parabola_extremum, read_diagnostics
 
     d = read_diagnostics(_outdir(name, cells, extra, scene))
@@ -175,9 +175,10 @@ def windows(name, cells, extra, scene):
         noise = np.std(v[win] - np.polyval(np.polyfit(t[win] - t[i], v[win], 4), t[win] - t[i]))
         c2 = np.polyfit(t[win] - t[i], v[win], 2)[0]
         shift = np.sqrt(noise / abs(c2))
+        below = (v[i] - np.interp(ref, t, v)) / v[i]  # the curve at the reference time
         print(f"| {' '.join([name] + extra)} | 1/{cells} | {'sharp' if suffix else 'smeared'} | "
               + " | ".join(cols) + f" | {100 * spread:.3f}% | {100 * noise / v[i]:.4f}% | "
-              f"{100 * shift / ref:.2f}% | {d['dt'][i]:.2e} |", flush=True)
+              f"{100 * shift / ref:.2f}% | {100 * below:.4f}% | {d['dt'][i]:.2e} |", flush=True)
 
 
 def run_one(name, cells, extra, scene):
@@ -226,8 +227,9 @@ def main():
         return run_one(a.variants[0], a.cells, a.sets, a.scene)
     if a.windows:
         print("| variant | h | measure | sampled | " + " | ".join(f"parabola +-{w:g}" for w in WINDOWS)
-              + f" | spread within +-{FLAT:g} | noise | time it moves | dt there |")
-        print("|---" * (8 + len(WINDOWS)) + "|")
+              + f" | spread within +-{FLAT:g} | noise | time it moves | "
+              "below u_max at the reference time | dt there |")
+        print("|---" * (9 + len(WINDOWS)) + "|")
         for name in a.variants or list(VARIANTS):
             windows(name, a.cells, a.sets, a.scene)
         return
