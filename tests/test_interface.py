@@ -95,10 +95,15 @@ it.finish()
 m = it.markers
 old_ids, old_pos = gather(m.ids), gather(m.positions)
 top = m.next_id
-region = np.zeros(lay.own_shape[::-1], dtype=bool)
 xs = np.arange(lo[0], lo[0] + n[0])
-region[0][:, (xs >= 40) & (xs < 60)] = True
-it.reseed(region, state.step)
+if sys.argv[2] == "full":  # the region over the whole owned block
+    region = np.zeros(lay.own_shape[::-1], dtype=bool)
+    region[0][:, (xs >= 40) & (xs < 60)] = True
+    it.reseed(region, state.step)
+else:  # the same region as a box of the block (what the conversion passes)
+    sel = np.flatnonzero((xs >= 40) & (xs < 60))
+    region = np.ones((1, n[1], len(sel)), dtype=bool)
+    it.reseed(region, state.step, (int(sel[0]) if len(sel) else 0, 0, 0))
 ids, pos = gather(m.ids), gather(m.positions)
 inside = lambda p: (p[:, 0] >= 40.0) & (p[:, 0] < 60.0)
 near = lambda p: (p[:, 0] >= 39.0) & (p[:, 0] < 61.0)  # seeding's attraction: <= 1 cell away
@@ -129,7 +134,11 @@ def result(stdout):
 @pytest.mark.mpi
 def test_conversion_methods_on_one_and_two_ranks(mpi_script, tmp_path):
     script = mpi_script(CONVERSION)
-    runs = {n: result(script(nprocs=n, timeout=180, args=[tmp_path / f"n{n}"])) for n in (1, 2)}
+    runs = {n: result(script(nprocs=n, timeout=180, args=[tmp_path / f"n{n}", "box"]))
+            for n in (1, 2)}
+    full = result(script(nprocs=1, timeout=180, args=[tmp_path / "full", "full"]))
+    # the region as a box of the block reseeds exactly what the whole-block region does
+    assert full == runs[1]
     for n, r in runs.items():
         print(f"{n} rank(s): {r}")
         # write phi in cells: the values are kept where they matter, the mask covers them,
@@ -230,3 +239,123 @@ def test_handover_keeps_what_no_stage_took_until_the_frame():
     assert h.unclaimed()["escaped"].count == 0
     with pytest.raises(KeyError):
         h.put("bubbles", one)
+
+
+# Interface.set_phi's local write (Refinement.rewrite, the restriction of the changed base
+# cells) against the whole-grid path (write, refresh, update_mask, finish) on the same input:
+# a ball of air in water, the mask built with kept points; the write is a tube along the
+# diagonal (it crosses every rank's block: air of radius 1.5 leaf cells, so tiles join the
+# mask) and a box over the ball's top written as deep water (its tiles leave the mask, their
+# cells are clamped), one kept point inside that box (its tile stays in).
+WRITE = r'''
+import json, sys
+import numpy as np
+from hybrid_mp.stack import init_petsc
+init_petsc([])
+from mpi4py import MPI
+from hybrid_mp.core.grid import Grid
+from hybrid_mp.interface.interface import Interface
+from hybrid_mp.interface.refinement import face_coefficients
+
+comm = MPI.COMM_WORLD
+POINTS = np.array([[0.1, 0.1, 0.1], [0.9, 0.2, 0.85], [0.5, 0.82, 0.5]])
+
+
+def build(dim, levels, n):
+    g = Grid((1.0,) * dim, n, ghost=3)
+    it = Interface(g, levels, band=3.0, dilate=1, cap=8.0, nested=3)
+    leaf = it.leaf
+    X, Y, Z = leaf.coordinates(leaf.cells)
+    r = np.sqrt((X - 0.5) ** 2 + (Y - 0.45) ** 2 + ((Z - 0.5) ** 2 if dim == 3 else 0.0))
+    it.phi_leaf.data[...] = 0.3 - r
+    it.phi_leaf.update_ghosts()
+    lo = g.origin + np.array(g.cells.own_start[:dim]) * g.h
+    hi = lo + np.array(g.cells.own_shape[:dim]) * g.h
+    p = POINTS[:, :dim]
+    mine = np.all((p >= lo) & (p < hi), axis=1)
+    it.keep_refined("bubbles", np.pad(p[mine], [(0, 0), (0, 3 - dim)]))
+    it.update_mask()
+    it.finish()
+    return it
+
+
+def the_write(it, dim):
+    leaf = it.leaf
+    lay, h = leaf.cells, leaf.h
+    X, Y, Z = np.broadcast_arrays(*leaf.coordinates(lay, ghosted=False))
+    P = np.stack([X, Y, Z][:dim], axis=-1)
+    axis = np.ones(dim) / np.sqrt(dim)
+    dist = np.linalg.norm(P - (P @ axis)[..., None] * axis, axis=-1)
+    tube = dist < 4 * h
+    box = (np.abs(X - 0.5) < 0.2) & (Y > 0.6) & (Y < 0.95)
+    if dim == 3:
+        box &= np.abs(Z - 0.5) < 0.2
+    values = np.where(tube, 1.5 * h - dist, -6.0 * h)
+    pick = tube | box
+    kji = np.argwhere(pick)
+    cells = kji[:, ::-1] + np.array(lay.own_start)
+    return cells, values[pick]
+
+
+def compare(dim, levels, n):
+    a, b = build(dim, levels, n), build(dim, levels, n)
+    mask_before = a.mask.tile_mask.copy()
+    cells, values = the_write(a, dim)
+    a.set_phi(cells, values)
+    local = cells - np.array(b.leaf.cells.own_start)
+    b.phi_leaf.owned[local[:, 2], local[:, 1], local[:, 0]] = values
+    b.phi_leaf.update_ghosts()
+    b.update_mask()
+    b.finish()
+    ra, rb = a.mask, b.mask
+    same = {"phi_leaf": np.array_equal(a.phi_leaf.data, b.phi_leaf.data),
+            "phi": np.array_equal(a.phi.data, b.phi.data),
+            "tile_mask": np.array_equal(ra.tile_mask, rb.tile_mask),
+            "mask": np.array_equal(ra.mask, rb.mask),
+            "active_cells": ra.active_cells == rb.active_cells}
+    beta_a = a.face_coefficients(1000.0, 1.2)
+    beta_b = b.face_coefficients(1000.0, 1.2)
+    same["beta"] = all(np.array_equal(x, y) for x, y in zip(beta_a, beta_b))
+    # the face coefficients are handed out again (read-only) until phi_leaf is written
+    again = a.face_coefficients(1000.0, 1.2)
+    cached = all(x is y and not x.flags.writeable for x, y in zip(beta_a, again))
+    a.set_phi(cells[:1], values[:1] - h_of(a))
+    fresh = a.face_coefficients(1000.0, 1.2)
+    if levels:
+        direct = face_coefficients(a.base, a.phi_leaf, 1000.0, 1.2)
+    else:
+        from hybrid_mp.interface.phase import face_coefficients as fc
+        direct = fc(a.base, a.phi, 1000.0, 1.2, "ghost-fluid")
+    renewed = all(np.array_equal(x, y) for x, y in zip(fresh, direct)) and not all(
+        x is y for x, y in zip(fresh, beta_a))
+    out = {k: bool(comm.allreduce(bool(v), op=MPI.LAND)) for k, v in same.items()}
+    out["cached"] = bool(comm.allreduce(bool(cached), op=MPI.LAND))
+    out["renewed"] = bool(comm.allreduce(bool(renewed), op=MPI.LAND))
+    out["written"] = comm.allreduce(len(cells))
+    out["writers"] = comm.allreduce(int(len(cells) > 0))
+    out["joined"] = comm.allreduce(int((ra.tile_mask & ~mask_before).sum()))
+    out["left"] = comm.allreduce(int((mask_before & ~ra.tile_mask).sum()))
+    return out
+
+
+def h_of(it):
+    return it.leaf.h
+
+
+res = {f"{d}d_L{l}": compare(d, l, n) for d, l, n in ((3, 1, 16), (2, 2, 12), (2, 0, 32))}
+if comm.rank == 0:
+    print("RESULT " + json.dumps(res))
+'''
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("nprocs", [1, 2, 3])
+def test_a_local_write_equals_the_whole_grid_rebuild_bit_for_bit(mpi_script, nprocs):
+    r = result(mpi_script(WRITE)(nprocs=nprocs, timeout=300))
+    print(f"{nprocs} rank(s): {r}")
+    for case, c in r.items():
+        # the write reaches every rank, adds tiles to the mask and takes some out
+        assert c["writers"] == nprocs and c["joined"] > 0 and c["left"] > 0, case
+        for key in ("phi_leaf", "phi", "tile_mask", "mask", "active_cells", "beta"):
+            assert c[key], (case, key)
+        assert c["cached"] and c["renewed"], case

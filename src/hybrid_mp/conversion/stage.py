@@ -443,10 +443,12 @@ class Conversion(Stage):
         iface.set_phi(cells, new)
         beta_new = iface.face_coefficients(self.rho_w, self.rho_a, self.rule)
         self._give_momentum(state, beta_old, beta_new, momentum)
-        if iface.markers is not None:
-            changed = np.zeros(shape, dtype=bool)
-            changed[kji] = True
-            iface.reseed(_dilate(changed, self.dim), state.step)
+        if iface.markers is not None:  # the changed cells and one cell around them
+            lo = [max(int(c.min()) - 1, 0) if len(c) else 0 for c in kji]
+            hi = [min(int(c.max()) + 2, n) if len(c) else 0 for c, n in zip(kji, shape)]
+            changed = np.zeros([b - a for a, b in zip(lo, hi)], dtype=bool)
+            changed[tuple(c - a for c, a in zip(kji, lo))] = True
+            iface.reseed(_dilate(changed, self.dim), state.step, lo[::-1])
         return change
 
     def _give_momentum(self, state, beta_old, beta_new, momentum):

@@ -264,6 +264,9 @@ class Field:
         self.data[...] = 0.0
         self.owned = self.data[layout.owned]
         self._sum = None  # the global Vec of add_ghost_contributions (made on first use)
+        # counts the ghost refreshes: every writer ends with one, so a reader that keeps
+        # what it derived from the field knows when to derive it again (Interface)
+        self.version = 0
 
     @property
     def bc(self):
@@ -282,6 +285,7 @@ class Field:
         self._planes = {}
 
     def update_ghosts(self):
+        self.version += 1
         if self.grid.petsc_ghosts:  # one rank, no periodic axis: no ghost comes from PETSc
             self.layout.da.localToLocal(self.local, self.local)
         self.fill_wall_ghosts()

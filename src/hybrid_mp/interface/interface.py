@@ -66,6 +66,7 @@ class Interface:
         self.markers = None
         self._reseed = None
         self._keep = {}
+        self._beta, self._beta_key = None, None  # face_coefficients' cache
 
     def fields(self):
         """The state fields it owns, by name (checkpointed): phi, and phi_leaf when L > 0."""
@@ -101,10 +102,23 @@ class Interface:
     def face_coefficients(self, rho_water, rho_air, rule="ghost-fluid"):
         """1/rho on the base faces of every axis (`phase.face_coefficients`); with L > 0 and
         the ghost-fluid rule, the leaf's sub-cell water fraction of each face's dual cell
-        (`refinement.face_coefficients`). Collective."""
-        if self.refinement is not None and rule == "ghost-fluid":
-            return self.refinement.face_coefficients(self.phi_leaf, rho_water, rho_air)
-        return face_coefficients(self.base, self.phi, rho_water, rho_air, rule)
+        (`refinement.face_coefficients`). Computed once per state of the level set: the
+        arrays (read-only) are handed out again until the field they come from is written
+        (its ghost refresh, `Field.version`), so the bubbles' coupling, the conversion and
+        the flow of a step share one evaluation. Collective (every rank has the same cache
+        state: the fields are refreshed collectively)."""
+        ghost_fluid = self.refinement is not None and rule == "ghost-fluid"
+        src = self.phi_leaf if ghost_fluid else self.phi
+        key = (src.version, float(rho_water), float(rho_air), rule)
+        if self._beta_key != key:
+            if ghost_fluid:
+                beta = self.refinement.face_coefficients(self.phi_leaf, rho_water, rho_air)
+            else:
+                beta = face_coefficients(self.base, self.phi, rho_water, rho_air, rule)
+            for b in beta:
+                b.setflags(write=False)
+            self._beta, self._beta_key = beta, key
+        return list(self._beta)
 
     def water_volume(self):
         """Global volume (area in 2D) of phi_leaf <= 0. Collective."""
@@ -115,9 +129,13 @@ class Interface:
     # -- what the SPH <-> level-set conversion uses ----------------------------------------------
     def set_phi(self, cells, values):
         """Write phi_leaf = values in the leaf cells `cells` ((n, 3) GLOBAL leaf indices
-        (i, j, k) of cells this rank owns; k = 0 in 2D), then restore the invariants: ghosts
-        refreshed, the mask rebuilt (so it covers every written cell with |value| < band),
-        phi_leaf clamped outside it and restricted to phi. Collective (a rank may pass none)."""
+        (i, j, k) of cells this rank owns; k = 0 in 2D), then restore the invariants: the
+        mask redone where the written cells can change it (`Refinement.rewrite`: what a
+        rebuild from phi_leaf gives, as long as phi_leaf changed nowhere else since the last
+        `update_mask`; it covers every written cell with |value| < band), phi_leaf clamped
+        outside it there, ghosts refreshed, phi restricted at the base cells that changed.
+        The cost follows the written cells' tiles, not the leaf block. Collective (a rank
+        may pass none)."""
         cells = np.asarray(cells, dtype=np.int64).reshape(-1, 3)
         lay = self.leaf.cells
         local = cells - np.array(lay.own_start, dtype=np.int64)
@@ -125,9 +143,10 @@ class Interface:
         if self.base.comm.allreduce(int(((local < 0) | (local >= n)).any())):  # on every rank
             raise ValueError("Interface.set_phi: a cell is not owned by the rank that passes it")
         self.phi_leaf.owned[local[:, 2], local[:, 1], local[:, 0]] = values
+        tiles = self.mask.rewrite(self.phi_leaf, local) if self.mask is not None else None
         self.phi_leaf.update_ghosts()
-        self.update_mask()
-        self.finish()
+        if self.refinement is not None:
+            self.refinement.restrict(self.phi_leaf, self.phi, tiles)
 
     def keep_refined(self, name, positions):
         """Keep the tiles holding `positions` ((n, 3), on this rank's block) inside the mask
@@ -140,11 +159,13 @@ class Interface:
         reseed(region, step)."""
         self.markers, self._reseed = markers, reseed
 
-    def reseed(self, region, step):
-        """Markers anew in a region: every marker in a leaf cell where `region` (bool, this
-        rank's owned leaf cells, (z, y, x)) is True is deleted, and the region's band cells
-        get new markers as the periodic reseeding seeds them (random numbers from the cell,
-        `step` and the slot). Collective. Returns the markers seeded on this rank."""
+    def reseed(self, region, step, corner=(0, 0, 0)):
+        """Markers anew in a region: every marker in a leaf cell where `region` (bool, (z, y,
+        x), over a box of this rank's owned leaf cells whose first cell is the owned cell
+        `corner`, (i, j, k); the default: the whole owned block) is True is deleted, and the
+        region's band cells get new markers as the periodic reseeding seeds them (random
+        numbers from the cell, `step` and the slot). Only the box is visited. Collective.
+        Returns the markers seeded on this rank."""
         if self._reseed is None:
             raise ValueError("Interface.reseed: no markers (levelset.method = \"plain\")")
-        return self._reseed(np.asarray(region, dtype=bool), step)
+        return self._reseed(np.asarray(region, dtype=bool), step, corner)

@@ -122,8 +122,8 @@ class ParticleLevelSet(LevelSet):
         self._counts = dict.fromkeys(("corrected", "escaped_air", "escaped_water", "seeded",
                                       "deleted", "markers", "band_cells"), 0)
         super().setup(state, restart)
-        self.interface.attach_markers(self.markers, lambda region, step:
-                                      self._reseed_region(state, region, step))
+        self.interface.attach_markers(self.markers, lambda region, step, corner:
+                                      self._reseed_region(state, region, step, corner))
         if not restart:
             self._reseed(state, step=0)
         self._figures = self._measure_pls(state)
@@ -302,36 +302,53 @@ class ParticleLevelSet(LevelSet):
         deleted = m.remove(delete.astype(bool))
         return self._seed(phi, self.mask, counts, step), int(deleted)
 
-    def _reseed_region(self, state, region, step):
-        """`Interface.reseed`: markers in the cells of `region` (owned leaf cells) deleted, the
-        region's band cells seeded to the per-cell count. Collective; returns the number seeded."""
+    def _reseed_region(self, state, region, step, corner=(0, 0, 0)):
+        """`Interface.reseed`: markers in the cells of `region` (bool [k, j, i] over a box of
+        the owned leaf cells whose first cell is owned cell `corner`, (i, j, k)) deleted, the
+        region's band cells seeded to the per-cell count. Only the box is visited (and the
+        markers once, by a kernel): the cost follows the region, not the block. Collective;
+        returns the number seeded."""
         g, phi, m = self.grid, self.interface.phi_leaf, self.markers
+        region = np.ascontiguousarray(region, dtype=bool)
+        corner = np.array(corner, dtype=np.int64)
         if m.count:
-            cell = [np.clip(np.floor((m.positions[:, d] - self.origin3[d]) / g.h).astype(np.int64)
-                            - self.start[d], 0, self.shape[d] - 1) if d < g.dim
-                    else np.zeros(m.count, dtype=np.int64) for d in range(3)]
-            m.remove(region[cell[2], cell[1], cell[0]])
-        mask = np.zeros_like(self.mask)
-        K.band_cells(phi.data, self.own, self.seed_band * g.h, mask)
+            inside = np.empty(m.count, dtype=np.uint8)
+            if K.in_region(m.positions, m.count, g.dim, self.origin3, g.h, self.start,
+                           self.shape, corner, region, inside):
+                m.remove(inside.view(bool))
+        nz, ny, nx = region.shape
+        own = self.own[::2] + corner  # the box's first cell, local ghosted (i, j, k)
+        box = np.array([own[0], own[0] + nx, own[1], own[1] + ny, own[2], own[2] + nz],
+                       dtype=np.int64)
+        mask = np.zeros(region.shape, dtype=np.uint8)
+        K.band_cells(phi.data, box, self.seed_band * g.h, mask)
         mask &= region.astype(np.uint8)
-        return self._seed(phi, mask, np.zeros(mask.shape, dtype=np.int64), step)
+        return self._seed(phi, mask, np.zeros(mask.shape, dtype=np.int64), step, box,
+                          self.start + corner)
 
-    def _seed(self, phi, mask, counts, step):
-        """New markers in the cells of `mask` with counts below the target. Collective."""
+    def _seed(self, phi, mask, counts, step, own=None, start=None):
+        """New markers in the cells of `mask` with counts below the target (mask, counts: the
+        owned block, or the box `own` (local ghosted bounds) from global cell `start`).
+        Collective."""
         g, m = self.grid, self.markers
+        own = self.own if own is None else own
+        start = self.start if start is None else start
         band = self.seed_band * g.h
         need = int(np.where(mask > 0, np.maximum(self.target - counts, 0), 0).sum())
         pos = np.zeros((need, 3))
         sign = np.zeros(need)
         radius = np.zeros(need)
         keys = np.zeros(need, dtype=np.int64)
-        k = K.seed(phi.data, self.org, g.h, g.dim, self.own, self.start, self.nglobal, mask,
+        k = K.seed(phi.data, self.org, g.h, g.dim, own, start, self.nglobal, mask,
                    counts, self.target, step, band, self.rmin, self.rmax, self.origin3, self.lo,
                    self.hi, pos, sign, radius, keys)
         space = int(np.prod(self.nglobal)) * self.target
+        before = m.count
         m.add(pos[:k], keys=keys[:k], key_space=space, sign=sign[:k].astype(np.int8),
               radius=radius[:k])
-        stats = m.migrate()
+        # the markers there were are home (migrated by the step's advection, not moved since):
+        # only the new ones may have left the block
+        stats = m.migrate(first=before)
         if stats["removed"]:
             raise SolverError(f"pls: {stats['removed']} seeded markers fell outside the domain")
         return int(k)

@@ -107,6 +107,10 @@ class Refinement:
         self.vreach = -(-(D // 2 + 1) // t)
         self.cap = (float(cap) if cap else 8.0) * self.leaf.h  # cap: in leaf cells
         self.field = self.tiles.new_field("refinement")  # 1 inside the mask (tiles, ghosted)
+        # the undilated mask of the last update, ghosted (what `rewrite` changes), and the
+        # tiles of its points
+        self._near_field = self.tiles.new_field("refinement_near")
+        self._held = None
         self.tile_mask = np.zeros(self.tiles.cells.own_shape[::-1], dtype=np.uint8)
         self.mask = np.zeros(base.cells.own_shape[::-1], dtype=np.uint8)  # refined base cells
         self._near = np.zeros_like(self.tile_mask)
@@ -123,11 +127,14 @@ class Refinement:
         both dilated alike. Collective (ghost refreshes of the tile field). Returns the local
         number of refined base cells (base cells with a masked tile)."""
         K.near_blocks(phi_leaf.data, self._off, self.tile, self._tz, self.band, self._near)
+        self._held = None
         if points is not None and len(points):
-            self._near[self._tile_index(points)] = 1
-        m = self.field
-        m.owned[...] = self._near
-        m.update_ghosts()
+            self._held = self._tile_index(points)
+            self._near[self._held] = 1
+        near, m = self._near_field, self.field
+        near.owned[...] = self._near
+        near.update_ghosts()
+        m.data[...] = near.data
         data = self._dilated(m, self.dilate)
         self.tile_mask[...] = m.owned > 0.5
         self.mask[...] = _blocks(self.tile_mask, self.f // self.tile,
@@ -138,6 +145,69 @@ class Refinement:
             reach = self.vreach if p == self.nested - 1 else self.reach
             self.blocks.append(self._block_array(self._dilated(m, reach)))
         return self.active_cells
+
+    def rewrite(self, phi_leaf, cells):
+        """After phi_leaf changed in the owned leaf cells `cells` ((n, 3) local owned (i, j,
+        k)) and nowhere else since the last `update`: the mask rule applied again on the
+        tiles holding them (with that update's points), the tile mask and the refined base
+        cells redone where that can change them (up to `dilate` tiles away, on this rank or
+        a neighbour), the leaf cells of tiles now outside the mask clamped (ghosts not
+        refreshed). tile_mask, mask and active_cells are then `update`'s from the new
+        phi_leaf bit for bit; the nested masks `blocks` are left to the next update (None
+        until then). The cost follows the tiles, not the leaf block: one pass over the tile
+        grid's bytes to find what changed. Collective (one ghost refresh of the tile field).
+        Returns the owned tiles ((m, 3), (bi, bj, bk)) whose leaf cells changed (written or
+        clamped), for `restrict`."""
+        t, tz, dim = self.tile, self._tz, self.base.dim
+        tiles = np.unique(np.asarray(cells, dtype=np.int64).reshape(-1, 3)
+                          // np.array([t, t, tz]), axis=0)
+        rule = np.empty(len(tiles), dtype=np.uint8)
+        K.near_tiles(phi_leaf.data, self._off, t, tz, self.band, tiles, rule)
+        at = (tiles[:, 2], tiles[:, 1], tiles[:, 0])
+        self._near[at] = rule
+        if self._held is not None:
+            self._near[self._held] = 1
+        near = self._near_field
+        before = near.data > 0.5
+        near.owned[at] = self._near[at]
+        near.update_ghosts()
+        now = near.data > 0.5
+        self.blocks = None
+        R = self.dilate
+        ghost = self.tiles.ghost
+        o = np.array(self.tiles.cells.owned_offset[::-1], dtype=np.int64)  # (z, y, x)
+        n = np.array(self.tile_mask.shape, dtype=np.int64)
+        reach = np.array([R if dim == 3 else 0, R, R], dtype=np.int64)
+        if R > ghost:  # the dilation needs more than the ghosts: the whole tile grid's way
+            m = self.field
+            m.data[...] = near.data
+            self._dilated(m, R)
+            lo, hi, new = np.zeros(3, np.int64), n, m.owned > 0.5
+        else:
+            moved = np.argwhere(before != now)
+            lo = np.maximum(moved.min(axis=0) - reach - o, 0) if len(moved) else n
+            hi = np.minimum(moved.max(axis=0) + reach + 1 - o, n) if len(moved) else n
+            if np.any(lo >= hi):
+                lo = hi = n
+            window = now[tuple(slice(o[a] + lo[a] - reach[a], o[a] + hi[a] + reach[a])
+                               for a in range(3))]
+            new = _box_dilated(window, reach)
+        win = tuple(slice(a, b) for a, b in zip(lo, hi))
+        old = self.tile_mask[win].copy()
+        self.tile_mask[win] = new
+        left = np.argwhere(old & ~new)[:, ::-1] + lo[::-1]  # tiles that left the mask
+        clamp = np.unique(np.concatenate([left, tiles[self.tile_mask[at] == 0]]), axis=0)
+        K.clamp_tiles(phi_leaf.data, self._off, t, tz, clamp, self.cap)
+        r = self.f // t  # tiles per base cell along an axis
+        rz = r if dim == 3 else 1
+        per = np.array([rz, r, r])
+        blo, bhi = lo // per, -(-hi // per)
+        bwin = tuple(slice(a, b) for a, b in zip(blo, bhi))
+        twin = tuple(slice(a * p, b * p) for a, b, p in zip(blo, bhi, per))
+        was = int(self.mask[bwin].sum())
+        self.mask[bwin] = _blocks(self.tile_mask[twin], r, dim).max(axis=(1, 3, 5))
+        self.active_cells += int(self.mask[bwin].sum()) - was
+        return np.unique(np.concatenate([tiles, clamp]), axis=0)
 
     def _tile_index(self, points):
         """(z, y, x) index arrays of the owned tiles holding `points` (clipped to the block)."""
@@ -199,13 +269,30 @@ class Refinement:
         return self.mask.astype(float)
 
     # -- leaf -> base ------------------------------------------------------------------------
-    def restrict(self, phi_leaf, phi_base):
-        """phi_base (owned, then ghosts) = phi_leaf's multilinear value at the base centres."""
+    def restrict(self, phi_leaf, phi_base, tiles=None):
+        """phi_base (owned, then ghosts) = phi_leaf's multilinear value at the base centres;
+        with `tiles` ((m, 3) owned mask tiles, (bi, bj, bk)) only at the base cells holding
+        them, the same sums in the same order (numpy's mean over the 2^d leaf cells: each
+        row along x summed, the rows added in (z, y) order), so bit for bit the whole
+        restriction's values there."""
         f, dim = self.f, self.base.dim
         v = _blocks(phi_leaf.owned, f, dim)
         c = slice(f // 2 - 1, f // 2 + 1)
         cz = c if dim == 3 else slice(0, 1)
-        phi_base.owned[...] = v[:, cz, :, c, :, c].mean(axis=(1, 3, 5))
+        if tiles is None:
+            phi_base.owned[...] = v[:, cz, :, c, :, c].mean(axis=(1, 3, 5))
+        else:
+            r = self.f // self.tile
+            cells = np.unique(np.asarray(tiles, dtype=np.int64).reshape(-1, 3)
+                              // np.array([r, r, r if dim == 3 else 1]), axis=0)
+            k, j, i = cells[:, 2], cells[:, 1], cells[:, 0]
+            lo = f // 2 - 1
+            total = None
+            for dz in ((lo, lo + 1) if dim == 3 else (0,)):
+                for dy in (lo, lo + 1):
+                    row = v[k, dz, j, dy, i, lo] + v[k, dz, j, dy, i, lo + 1]
+                    total = row if total is None else total + row
+            phi_base.owned[k, j, i] = total / (4 * (2 if dim == 3 else 1))
         phi_base.update_ghosts()
 
     def water_fraction(self, phi_leaf):
@@ -238,6 +325,21 @@ class Refinement:
             K.prolong(src.data, dst.data, c, b, float(self.f), own, active, fa)
         leaf_velocity.update_ghosts()
 
+
+
+def _box_dilated(a, reach):
+    """The interior of bool array `a` (`reach` (z, y, x) cells in from every side) dilated by
+    `reach` cells per axis: what `Refinement._dilated` gives those cells (a box filter)."""
+    for ax in range(3):
+        for _ in range(reach[ax]):
+            n = a.shape[ax]
+            lo, hi, mid = [slice(None)] * 3, [slice(None)] * 3, [slice(None)] * 3
+            lo[ax], mid[ax], hi[ax] = slice(0, n - 2), slice(1, n - 1), slice(2, n)
+            grown = a[tuple(mid)].copy()
+            grown |= a[tuple(lo)]
+            grown |= a[tuple(hi)]
+            a = grown
+    return a
 
 
 def _factor(base, phi_leaf):

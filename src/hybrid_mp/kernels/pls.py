@@ -224,6 +224,33 @@ def _cell(x, o, inv, start, n):
     return g
 
 
+@inline
+def _cell_of(x, o, h, start, n):
+    """numpy's np.clip(np.floor((x - o) / h) - start, 0, n - 1) (a division, as the
+    conversion's region lookup always did; `_cell` multiplies by 1 / h)."""
+    g = np.int64(np.floor((x - o) / h)) - start
+    return min(max(g, np.int64(0)), np.int64(n - 1))
+
+
+@kernel
+def in_region(pos, n, dim, origin, h, start, shape, corner, region, out):
+    """out[p] = 1 for the markers whose owned cell (clipped into the owned block of `shape`
+    cells from global `start`, (i, j, k)) is a True cell of `region` (bool [k, j, i], a box of
+    the owned block whose first cell is owned cell `corner`, (i, j, k)), else 0; returns
+    how many. One pass, no per-marker temporaries."""
+    nz, ny, nx = region.shape
+    m = 0
+    for p in range(n):
+        out[p] = 0
+        i = _cell_of(pos[p, 0], origin[0], h, start[0], shape[0]) - corner[0]
+        j = _cell_of(pos[p, 1], origin[1], h, start[1], shape[1]) - corner[1]
+        k = (_cell_of(pos[p, 2], origin[2], h, start[2], shape[2]) if dim == 3 else 0) - corner[2]
+        if 0 <= i < nx and 0 <= j < ny and 0 <= k < nz and region[k, j, i]:
+            out[p] = 1
+            m += 1
+    return m
+
+
 @kernel
 def count_cells(pos, n, dim, origin, h, start, shape, mask, target, counts, delete):
     """Per owned cell: markers in it (counts, owned shape [k, j, i]). delete[p] = 1 for markers

@@ -9,7 +9,7 @@ b = base ghost_start + base stagger, that is x_b = (i + c[0]) / f - b[0] (and so
 import numpy as np
 
 from hybrid_mp.interface.phase import HALF_WIDTH
-from hybrid_mp.kernels import jit
+from hybrid_mp.kernels import inline, jit
 
 
 @jit
@@ -61,6 +61,26 @@ def prolong(src, dst, c, b, f, own, active, fa):
     return written
 
 
+@inline
+def _near(phi, i0, j0, k0, f, fz, band):
+    """1 if a leaf cell of the tile whose first cell is local (i0, j0, k0) has |phi| < band."""
+    for k in range(k0, k0 + fz):
+        for j in range(j0, j0 + f):
+            for i in range(i0, i0 + f):
+                if abs(phi[k, j, i]) < band:
+                    return 1
+    return 0
+
+
+@inline
+def _clamp(phi, i0, j0, k0, f, fz, cap):
+    """The tile's leaf cells (first one local (i0, j0, k0)) become their clamped sign +-cap."""
+    for k in range(k0, k0 + fz):
+        for j in range(j0, j0 + f):
+            for i in range(i0, i0 + f):
+                phi[k, j, i] = cap if phi[k, j, i] > 0 else -cap
+
+
 @jit
 def near_blocks(phi, off, f, fz, band, near):
     """near[bk, bj, bi] (owned blocks of f leaf cells per axis: mask tiles) = 1 if some leaf
@@ -70,18 +90,16 @@ def near_blocks(phi, off, f, fz, band, near):
     for bk in range(nbz):
         for bj in range(nby):
             for bi in range(nbx):
-                hit = 0
-                for k in range(off[2] + bk * fz, off[2] + (bk + 1) * fz):
-                    for j in range(off[1] + bj * f, off[1] + (bj + 1) * f):
-                        for i in range(off[0] + bi * f, off[0] + (bi + 1) * f):
-                            if abs(phi[k, j, i]) < band:
-                                hit = 1
-                                break
-                        if hit:
-                            break
-                    if hit:
-                        break
-                near[bk, bj, bi] = hit
+                near[bk, bj, bi] = _near(phi, off[0] + bi * f, off[1] + bj * f,
+                                         off[2] + bk * fz, f, fz, band)
+
+
+@jit
+def near_tiles(phi, off, f, fz, band, tiles, out):
+    """out[q] = near_blocks' value of the owned tile tiles[q] = (bi, bj, bk)."""
+    for q in range(tiles.shape[0]):
+        out[q] = _near(phi, off[0] + tiles[q, 0] * f, off[1] + tiles[q, 1] * f,
+                       off[2] + tiles[q, 2] * fz, f, fz, band)
 
 
 @jit
@@ -92,12 +110,16 @@ def clamp_outside(phi, off, f, fz, mask, cap):
     for bk in range(nbz):
         for bj in range(nby):
             for bi in range(nbx):
-                if mask[bk, bj, bi]:
-                    continue
-                for k in range(off[2] + bk * fz, off[2] + (bk + 1) * fz):
-                    for j in range(off[1] + bj * f, off[1] + (bj + 1) * f):
-                        for i in range(off[0] + bi * f, off[0] + (bi + 1) * f):
-                            phi[k, j, i] = cap if phi[k, j, i] > 0 else -cap
+                if not mask[bk, bj, bi]:
+                    _clamp(phi, off[0] + bi * f, off[1] + bj * f, off[2] + bk * fz, f, fz, cap)
+
+
+@jit
+def clamp_tiles(phi, off, f, fz, tiles, cap):
+    """clamp_outside on the owned tiles tiles[q] = (bi, bj, bk) only (whatever the mask)."""
+    for q in range(tiles.shape[0]):
+        _clamp(phi, off[0] + tiles[q, 0] * f, off[1] + tiles[q, 1] * f,
+               off[2] + tiles[q, 2] * fz, f, fz, cap)
 
 
 @jit

@@ -397,7 +397,7 @@ class Particles:
         self._version += 1
 
     # -- migration ---------------------------------------------------------------------------
-    def migrate(self):
+    def migrate(self, first=0):
         """Collective: send every particle to the rank that owns its cell; returns self.stats.
 
         Periodic axes wrap first; beyond a wall a particle is clamped or removed (counted in
@@ -405,10 +405,13 @@ class Particles:
         "removed" and "nonfinite"). stats "sent"/"received" are this rank's, "crossed" global.
         When no particle left this rank's block (one exact pass, `kernels.particles.all_home`)
         no per-particle work follows; every rank still reaches the same collectives.
+        first: the caller knows the particles before it are home (migrated, not moved since;
+        e.g. the rest of a set new particles were just added to): only the others are
+        checked, so the cost follows what was added.
         """
-        return self._migrate(home=False)
+        return self._migrate(home=False, first=first)
 
-    def _migrate(self, home):
+    def _migrate(self, home, first=0):
         """migrate(); home=True: the caller knows every particle is inside this rank's block
         (advect's safe-box count), so the all_home pass is skipped."""
         from hybrid_mp.kernels.particles import (
@@ -424,7 +427,8 @@ class Particles:
         pos = self._cols["positions"]
         geometry = (self.grid.dim, self._origin, self._length, self.grid.h, self._periodic)
         tables = (self._tabs[0], self._tabs[1], self._tabs[2], self._rank_of)
-        if home or all_home(pos, n, *geometry, *tables, me):
+        first = min(max(int(first), 0), n)
+        if home or all_home(pos[first:], n - first, *geometry, *tables, me):
             # Nothing left this block (the usual step): no per-particle arrays; the
             # collectives below are still reached (other ranks may send to us).
             counts = np.zeros(4, dtype=np.int64)
