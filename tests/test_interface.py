@@ -359,3 +359,56 @@ def test_a_local_write_equals_the_whole_grid_rebuild_bit_for_bit(mpi_script, npr
         for key in ("phi_leaf", "phi", "tile_mask", "mask", "active_cells", "beta"):
             assert c[key], (case, key)
         assert c["cached"] and c["renewed"], case
+
+
+def test_face_coefficients_once_per_step_change_no_result(tmp_path, monkeypatch):
+    """The pour's cluster case with one level (bubbles two-way coupled, a cluster written into
+    the level set in the first step): 3 steps with the face coefficients shared by the
+    bubbles, the conversion and the flow, and with every call computing them anew (the cache
+    emptied before each): fields, bubbles and diagnostics bit for bit; fewer evaluations."""
+    from test_conversion_stage import CLUSTER, _parsed
+
+    from hybrid_mp import api
+    from hybrid_mp.interface import refinement
+    from hybrid_mp.interface.interface import Interface
+
+    evaluations = [0]
+    compute = refinement.face_coefficients
+
+    def counted(*args):
+        evaluations[0] += 1
+        return compute(*args)
+
+    monkeypatch.setattr(refinement, "face_coefficients", counted)
+
+    def run(out):
+        evaluations[0] = 0
+        r = api.Run(api.scene("pour", _parsed(CLUSTER + ["grid.levels=1"])), out)
+        r.advance(3)
+        conv = next(s for s in r.sim.stages if s.name == "conversion")
+        st = r.state
+        got = {"phi": st.interface.phi.data.copy(), "phi_leaf": st.interface.phi_leaf.data.copy(),
+               "pressure": st.fields["pressure"].data.copy()}
+        got.update({f"u{d}": c.data.copy() for d, c in enumerate(st.velocity.components)})
+        got["bubbles"] = r.particles("bubbles")
+        got["figures"] = conv.figures()
+        r.close()
+        return got, evaluations[0]
+
+    shared, n_shared = run(tmp_path / "shared")
+    original = Interface.face_coefficients
+
+    def uncached(self, *args, **kw):
+        self._beta_key = None
+        return original(self, *args, **kw)
+
+    monkeypatch.setattr(Interface, "face_coefficients", uncached)
+    fresh, n_fresh = run(tmp_path / "fresh")
+    assert shared["figures"]["to_levelset_total"] >= 1  # the cluster was written
+    for key in ("phi", "phi_leaf", "pressure", "u0", "u1", "u2"):
+        assert np.array_equal(shared[key], fresh[key]), key
+    for key, value in shared["bubbles"].items():
+        assert np.array_equal(value, fresh["bubbles"][key]), key
+    assert shared["figures"] == fresh["figures"]
+    print(f"face-coefficient evaluations in 3 steps: {n_shared} shared, {n_fresh} each call")
+    assert n_shared < n_fresh
