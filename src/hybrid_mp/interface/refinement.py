@@ -154,7 +154,9 @@ class Refinement:
         a neighbour), the leaf cells of tiles now outside the mask clamped (ghosts not
         refreshed). tile_mask, mask and active_cells are then `update`'s from the new
         phi_leaf bit for bit; the nested masks `blocks` are left to the next update (None
-        until then). The cost follows the tiles, not the leaf block: one pass over the tile
+        until then). (Between a level-set step's update and a write, phi_leaf has moved:
+        the rule is applied anew only on the written tiles, and a tile it would take out of
+        the mask stays in while it holds |phi| < band, so no interface cell is clamped.) The cost follows the tiles, not the leaf block: one pass over the tile
         grid's bytes to find what changed. Collective (one ghost refresh of the tile field).
         Returns the owned tiles ((m, 3), (bi, bj, bk)) whose leaf cells changed (written or
         clamped), for `restrict`."""
@@ -196,6 +198,14 @@ class Refinement:
         old = self.tile_mask[win].copy()
         self.tile_mask[win] = new
         left = np.argwhere(old & ~new)[:, ::-1] + lo[::-1]  # tiles that left the mask
+        # one that holds |phi| < band now stays in (the interface moved into it since the last
+        # update: the rule sees phi_leaf anew only on the written tiles); its cells keep their
+        # values. Never the case when phi_leaf changed nowhere else since that update.
+        live = np.empty(len(left), dtype=np.uint8)
+        K.near_tiles(phi_leaf.data, self._off, t, tz, self.band, left, live)
+        held = left[live > 0]
+        self.tile_mask[held[:, 2], held[:, 1], held[:, 0]] = 1
+        left = left[live == 0]
         clamp = np.unique(np.concatenate([left, tiles[self.tile_mask[at] == 0]]), axis=0)
         K.clamp_tiles(phi_leaf.data, self._off, t, tz, clamp, self.cap)
         r = self.f // t  # tiles per base cell along an axis
