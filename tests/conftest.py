@@ -51,6 +51,18 @@ def run_hybrid(args, nprocs=1, timeout=300, check=True):
     return run(["-m", "hybrid_mp", *args], nprocs=nprocs, timeout=timeout, check=check)
 
 
+def restarted_run(args, outdir, steps, nprocs=1, timeout=300):
+    """Run `args` to the end into outdir/full, and again into outdir/part stopped after
+    `steps` steps (a checkpoint every frame) and resumed from its checkpoint: the pair of run
+    directories a restart test compares."""
+    full, part = Path(outdir) / "full", Path(outdir) / "part"
+    run_hybrid([*args, "--output", full], nprocs=nprocs, timeout=timeout)
+    run_hybrid([*args, "--output", part, "--checkpoint-every", "1", "--steps", str(steps)],
+               nprocs=nprocs, timeout=timeout)
+    run_hybrid(["--restart", part, "--quiet"], nprocs=nprocs, timeout=timeout)
+    return full, part
+
+
 @pytest.fixture
 def mpi_script(tmp_path):
     """Write a script into tmp_path and return a runner for it: runner(nprocs) -> stdout."""

@@ -4,7 +4,7 @@ import csv
 
 import numpy as np
 import pytest
-from conftest import checkpoint, run_hybrid
+from conftest import checkpoint, restarted_run, run_hybrid
 from test_output import arrays, read_xdmf
 
 
@@ -84,10 +84,7 @@ def test_pour_restart_equals_the_uninterrupted_run(tmp_path):
     """The inflow's ghost water (levelset.InflowColumn) is rebuilt from the restored phi."""
     args = ["pour", "--set", "grid.resolution=16", "--set", "bubbles.enabled=false",
             "--t-end", "0.15", "--frames", "3", "--quiet"]
-    full, part = tmp_path / "full", tmp_path / "part"
-    run_hybrid([*args, "--output", full])
-    run_hybrid([*args, "--output", part, "--checkpoint-every", "1", "--steps", "5"])
-    run_hybrid(["--restart", part, "--quiet"])
+    full, part = restarted_run(args, tmp_path, steps=5)
     (phi_a, meta_a), (phi_b, meta_b) = final_fields(full), final_fields(part)
     assert meta_a["step"] == meta_b["step"] > 5
     diff = np.abs(phi_a["phi"] - phi_b["phi"]).max()

@@ -5,7 +5,7 @@ import textwrap
 
 import numpy as np
 import pytest
-from conftest import run_hybrid
+from conftest import restarted_run
 from test_navier_stokes import final_state
 
 from hybrid_mp.core.grid import Grid
@@ -314,11 +314,7 @@ def test_implicit_step_agrees_on_1_2_and_3_ranks(mpi_script, tmp_path):
 def test_implicit_viscosity_run_restarts_exactly(tmp_path):
     args = ["rising-bubble", "--set", "grid.resolution=32", "--set", "viscosity.scheme=implicit",
             "--t-end", "0.3", "--frames", "6", "--quiet"]
-    full, part = tmp_path / "full", tmp_path / "part"
-    run_hybrid([*args, "--output", full])
-    run_hybrid([*args, "--output", part, "--checkpoint-every", "1", "--steps", "9"])
-    run_hybrid(["--restart", part, "--quiet"])
-    a, b = final_state(full), final_state(part)
+    a, b = (final_state(d) for d in restarted_run(args, tmp_path, steps=9))
     for key in a:
         diff = np.abs(a[key] - b[key]).max()
         print(f"{key}: max |uninterrupted - restarted| = {diff:.2e}")
