@@ -236,6 +236,7 @@ def test_a_written_cluster_is_what_the_reinitialisation_keeps(tmp_path):
         h = phi.grid.h
         written = find_pockets(phi, conv.open_faces).table["volume"].sum()
         before = phi.owned.copy()
+        r.state.interface.update_mask()  # as the level-set stage's step begins
         ls.reinit_phi(phi)
         after = find_pockets(phi, conv.open_faces).table["volume"].sum()
         moved = float(np.abs(phi.owned - before).max()) / h

@@ -369,17 +369,21 @@ def test_face_coefficients_once_per_step_change_no_result(tmp_path, monkeypatch)
     from test_conversion_stage import CLUSTER, _parsed
 
     from hybrid_mp import api
-    from hybrid_mp.interface import refinement
+    from hybrid_mp.interface import interface, refinement
     from hybrid_mp.interface.interface import Interface
 
     evaluations = [0]
-    compute = refinement.face_coefficients
 
-    def counted(*args):
-        evaluations[0] += 1
-        return compute(*args)
+    def counted(compute):
+        def count(*args):
+            evaluations[0] += 1
+            return compute(*args)
+        return count
 
-    monkeypatch.setattr(refinement, "face_coefficients", counted)
+    # both ways Interface.face_coefficients computes them: the leaf's (ghost-fluid with a
+    # level) and phase's (every other rule: the pour scene's fraction)
+    monkeypatch.setattr(refinement, "face_coefficients", counted(refinement.face_coefficients))
+    monkeypatch.setattr(interface, "face_coefficients", counted(interface.face_coefficients))
 
     def run(out):
         evaluations[0] = 0
