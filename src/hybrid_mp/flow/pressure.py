@@ -54,7 +54,7 @@ Cheaper solves (all off by default, see docs/performance.md "Time step"):
   residual of cell c is -(h^2 / dt) (div u_new)_c, so this is PETSc's absolute tolerance).
 - max_div > 0 also stops it once max over the cells of |dt div u_new| <= max_div, Basilisk's
   test (navier-stokes/centered.h: poisson(..., tolerance = TOLERANCE / sq(dt)) on the maximum
-  residual): an infinity-norm bound on the true residual, h^2 max_div / dt^2 (`_MaxDivTest`).
+  residual): an infinity-norm bound on the true residual, h^2 max_div / dt^2 (`core.krylov.MaxNormTest`).
   A warm start that already meets it skips the AMG set-up and the solve (0 iterations).
 """
 
@@ -64,6 +64,7 @@ import time
 import numpy as np
 
 from hybrid_mp.core.grid import AXES
+from hybrid_mp.core.krylov import CONVERGED_ATOL, DIVERGED_ITS, MaxNormTest
 from hybrid_mp.core.profiling import log_event
 from hybrid_mp.errors import SolverError, UsageError
 from hybrid_mp.kernels import pressure as kp
@@ -96,7 +97,7 @@ def face_names(dim):
 def reason_name(reason):
     """PETSc's name of a KSPConvergedReason (as -ksp_converged_reason prints it)."""
     reason = int(reason)
-    if reason == -3:
+    if reason == DIVERGED_ITS:
         return "DIVERGED_ITS"  # petsc4py calls it DIVERGED_MAX_IT
     PETSc = petsc()
     for name in dir(PETSc.KSP.ConvergedReason):
@@ -131,7 +132,7 @@ class Projection:
         if not max_div >= 0:
             raise UsageError(f"max_div = {max_div!r}; allowed: a number >= 0 (0: off)")
         self.max_div = float(max_div)
-        self._max_div_test = _MaxDivTest(self.max_div, float(np.prod(grid.n))) if max_div else None
+        self._max_div_test = MaxNormTest(float(np.prod(grid.n))) if max_div else None
         # Adaptive reuse of the AMG hierarchy (see _solve): a solve on the kept hierarchy may
         # take amg_reuse times the iterations of the last solve on a fresh one; 0: rebuild
         # for every solve.
@@ -422,7 +423,7 @@ class Projection:
                     f"iterations ({_petsc_message(exc)})") from None
             raise UsageError(self._option_error(exc)) from None
         t3 = time.perf_counter()
-        reason = int(ksp.getConvergedReason()) if met is None else _CONVERGED_ATOL
+        reason = int(ksp.getConvergedReason()) if met is None else CONVERGED_ATOL
         res = float(ksp.getResidualNorm()) if met is None else met
         if reason < 0:
             raise SolverError(
@@ -489,7 +490,7 @@ class Projection:
             self.fresh_its, self.rebuilds = max(its, 1), self.rebuilds + 1
             self._wait = max(self._wait - 1, 0)
             return setup_s, its, True
-        if ksp.getConvergedReason() != _DIVERGED_ITS or limit >= max_it:
+        if ksp.getConvergedReason() != DIVERGED_ITS or limit >= max_it:
             self._backoff = 1
             return setup_s, its, False
         # the kept hierarchy fell behind the operator: rebuild it, continue the solve, and
@@ -513,7 +514,7 @@ class Projection:
         else None."""
         test = self._max_div_test
         if test is not None:
-            test.start(self.grid.h, dt, self.ksp, self.b.norm())
+            test.start(self.ksp, self.b.norm(), self.grid.h ** 2 * self.max_div / dt ** 2)
         if self.x.norm() == 0.0:
             return None
         r = self.b.duplicate()
@@ -576,55 +577,9 @@ class Projection:
                                      f"the projection has it {self.boundary[face]!r}: make it "
                                      "with grid.new_velocity(boundary=...)")
 
-class _MaxDivTest:
-    """KSP convergence test: PETSc's default (||r||_2 <= max(rtol ||b||, atol) with a
-    nonzero initial guess; divergence at dtol ||b|| or a NaN), or max_c |r_c| <= bound, the
-    residual's infinity norm, with bound = h^2 max_div / dt^2 (|r_c| = (h^2 / dt) |div u_c|).
-    The true residual b - A x (one mat-vec, KSPBuildResidual) is only formed once ||r||_2 <=
-    sqrt(N) bound, below which the maximum may meet the bound (||r||_inf >= ||r||_2 /
-    sqrt(N)). Norms are global, so every rank takes the same decision. Holds no PETSc object
-    and no projection (the KSP keeps it: no reference cycle through PETSc)."""
-
-    def __init__(self, max_div, cells):
-        self.max_div, self.root_n = max_div, math.sqrt(cells)
-        self.bound = self.ttol = self.dtol = math.inf
-
-    def start(self, h, dt, ksp, bnorm):
-        """The thresholds of the next solve (against ||b||, as PETSc's default test)."""
-        rtol, atol, dtol, _ = ksp.getTolerances()
-        self.bound = h * h * self.max_div / (dt * dt)
-        self.ttol, self.dtol = max(rtol * bnorm, atol), dtol * bnorm
-
-    def met(self, rnorm, r):
-        """Whether residual vector r (2-norm rnorm) meets the max_div bound."""
-        return rnorm <= self.root_n * self.bound and r.norm(_norm_inf()) <= self.bound
-
-    def __call__(self, ksp, its, rnorm):
-        if math.isnan(rnorm) or math.isinf(rnorm):
-            return _DIVERGED_NANORINF
-        if rnorm <= self.ttol:
-            return _CONVERGED_RTOL
-        if rnorm <= self.root_n * self.bound:
-            r = ksp.buildResidual()
-            done = self.met(rnorm, r)
-            r.destroy()
-            if done:
-                return _CONVERGED_ATOL
-        if its > 0 and rnorm >= self.dtol:
-            return _DIVERGED_DTOL
-        return _ITERATING
-
-
-def _norm_inf():
-    return petsc().NormType.NORM_INFINITY
-
 
 _DUMMY = np.zeros((1, 1, 1))
 BACKOFF_MAX = 64  # the longest run of fresh hierarchies between two tries of a kept one
-_DIVERGED_ITS = -3  # KSPConvergedReason (petsc4py calls it DIVERGED_MAX_IT)
-_ITERATING, _CONVERGED_RTOL, _CONVERGED_ATOL = 0, 2, 3
-_DIVERGED_DTOL, _DIVERGED_NANORINF = -4, -9
-
 
 
 def _mpi_max():

@@ -29,6 +29,9 @@
   half the memory of "aij"); its SOR is the same local symmetric sweep. "aij" stores every
   entry, for preconditioners that need it (hypre, gamg). The symmetry SBAIJ assumes holds
   when mu's ghosts hold their cells' values and dt is every rank's, as in a run.
+  `tol` > 0 also stops the solve, after at least one iteration, once max over the faces of
+  |r| / rho <= tol (the velocity's residual in velocity units, in the max norm, as Basilisk's
+  viscous multigrid measures it against TOLERANCE; `core.krylov.MaxNormTest`).
 """
 
 import time
@@ -36,6 +39,7 @@ import time
 import numpy as np
 
 from hybrid_mp.core.aij import AIJValues
+from hybrid_mp.core.krylov import MaxNormTest
 from hybrid_mp.core.profiling import log_event
 from hybrid_mp.errors import SolverError, UsageError
 from hybrid_mp.kernels.stress import add_viscous_stress, stress_rows
@@ -122,9 +126,11 @@ class Viscosity:
                 opts.setValue(self.prefix + key, value)
         ksp.setTolerances(rtol=self.rtol, max_it=10000)
         ksp.setInitialGuessNonzero(True)
-        if self.tol > 0:
-            self.inv_rho, self.r = self.x.duplicate(), self.x.duplicate()
-            ksp.setConvergenceTest(self._converged)
+        self.test = None
+        if self.tol > 0:  # at least one iteration: the first guess is only the explicit step
+            self.inv_rho = self.x.duplicate()
+            self.test = MaxNormTest(self.x.getSize(), min_its=1)
+            ksp.setConvergenceTest(self.test)
         try:
             ksp.setFromOptions()
         except PETSc.Error as exc:
@@ -201,43 +207,6 @@ class Viscosity:
             self.A.setValuesCSR(indptr, cols, vals)
         self.A.assemble()
 
-    def _residual_bounds(self, inv_rho):
-        """For the max-norm test: fill the vector of 1/rho; return the bounds on ||r||_2
-        between which the test needs the residual itself ((rho_min tol: below it every
-        |r_i| / rho_i <= tol), (sqrt(N) rho_max tol: above it some |r_i| / rho_i > tol))."""
-        from mpi4py import MPI
-
-        for d, w in enumerate(self._split(self.inv_rho)):
-            w[...] = inv_rho[d][self.grid.faces[d].owned]
-        a = self.inv_rho.getArray(readonly=True)
-        comm = self.grid.comm
-        inv_max = comm.allreduce(float(a.max(initial=0.0)), op=MPI.MAX)
-        inv_min = -comm.allreduce(-float(a.min(initial=np.inf)), op=MPI.MAX)
-        return self.tol / inv_max, np.sqrt(self.x.getSize()) * self.tol / inv_min
-
-    def _converged(self, ksp, its, rnorm):
-        """Stop once max_i |r_i| / rho_i <= tol (the residual of rho (u_new - u) = dt S(u_new)
-        divided by rho: the velocity's, in velocity units, in the max norm, as Basilisk's
-        viscous multigrid measures it against TOLERANCE) after at least one iteration, or
-        at rtol (||r|| <= rtol ||b||, PETSc's test); the true residual is computed only when
-        ||r||_2 cannot decide."""
-        PETSc = petsc()
-        if its == 0:
-            self._rtol_norm = self.rtol * self.b.norm()
-        if rnorm <= self._rtol_norm:
-            return PETSc.KSP.ConvergedReason.CONVERGED_RTOL
-        if its == 0 or rnorm > self._bounds[1]:
-            return PETSc.KSP.ConvergedReason.ITERATING
-        if rnorm > self._bounds[0]:
-            from mpi4py import MPI
-
-            ksp.buildResidual(self.r)
-            r = self.r.getArray(readonly=True) * self.inv_rho.getArray(readonly=True)
-            worst = self.grid.comm.allreduce(float(np.abs(r).max(initial=0.0)), op=MPI.MAX)
-            if worst > self.tol:
-                return PETSc.KSP.ConvergedReason.ITERATING
-        return PETSc.KSP.ConvergedReason.CONVERGED_ATOL
-
     def _split(self, vec, readonly=False):
         """Per component the owned face block (z, y, x) viewing the local part of `vec`."""
         a = vec.getArray(readonly=readonly)
@@ -263,8 +232,10 @@ class Viscosity:
             own = g.faces[d].owned
             b[...] = out[own]
             x[...] = out[own] * inv_rho[d][own]
-        if self.tol > 0:
-            self._bounds = self._residual_bounds(inv_rho)
+        if self.test is not None:  # the max-norm test weighs each face's residual by 1/rho
+            for d, w in enumerate(self._split(self.inv_rho)):
+                w[...] = inv_rho[d][g.faces[d].owned]
+            self.test.start(ksp, self.b.norm(), self.tol, weights=self.inv_rho)
         try:
             ksp.solve(self.b, self.x)
         except PETSc.Error as exc:
