@@ -2,7 +2,9 @@
 # A one-node Slurm cluster on this machine (Debian's slurmctld, slurmd, munge), for the tests of
 # slurm/*.sbatch: `sudo bash scripts/slurm_localhost.sh` installs what is missing, writes a
 # slurm.conf for localhost and starts munged, slurmctld and slurmd (no systemd needed).
-# Idempotent; `scripts/slurm_localhost.sh stop` stops the daemons. Not for production use.
+# Idempotent; `scripts/slurm_localhost.sh stop` stops the daemons, munged too (a munged killed
+# from outside leaves its socket behind, and every later MPI start then waits ~2.3 s in PMIx's
+# munge retries; TERM lets it remove the socket). Not for production use.
 set -euo pipefail
 
 stop() {  # TERM, then KILL what is left (a daemon busy with a job may not answer TERM)
@@ -17,6 +19,7 @@ stop() {  # TERM, then KILL what is left (a daemon busy with a job may not answe
 }
 if [ "${1:-}" = stop ]; then
   stop
+  pkill -x munged 2>/dev/null || true
   exit 0
 fi
 if [ "$(id -u)" -ne 0 ]; then

@@ -71,10 +71,14 @@ def slurm():
     """A running one-node Slurm with at least the 2 CPUs the jobs ask for. As root,
     scripts/slurm_localhost.sh is always run (it installs Debian's slurmctld, slurmd and munge if
     missing, and restarts daemons that run another configuration); otherwise an existing Slurm
-    is used, and without one the tests are skipped. Under CI it must work."""
+    is used, and without one the tests are skipped. Under CI it must work. Daemons the fixture
+    started are stopped after the module: left running, a munged killed from outside leaves a
+    stale socket that makes every later MPI start wait ~2.3 s (PMIx's munge retries)."""
+    script = ["bash", str(ROOT / "scripts" / "slurm_localhost.sh")]
+    started = False
     if os.geteuid() == 0:
-        proc = subprocess.run(["bash", str(ROOT / "scripts" / "slurm_localhost.sh")],
-                              capture_output=True, text=True, timeout=600)
+        started = subprocess.run(["pgrep", "-x", "slurmctld"], capture_output=True).returncode != 0
+        proc = subprocess.run(script, capture_output=True, text=True, timeout=600)
         assert proc.returncode == 0, proc.stdout + proc.stderr
     elif not (shutil.which("sinfo") and subprocess.run(["sinfo", "-h"]).returncode == 0):
         if os.environ.get("CI"):
@@ -82,7 +86,9 @@ def slurm():
         pytest.skip("no running Slurm and not root: scripts/slurm_localhost.sh needs root")
     cpus = subprocess.run(["sinfo", "-h", "-o", "%c"], capture_output=True, text=True).stdout
     assert int(cpus.split()[0]) >= 2, f"the Slurm node has {cpus.strip()} CPUs; the jobs need 2"
-    return True
+    yield True
+    if started:
+        subprocess.run(script + ["stop"], capture_output=True, timeout=120)
 
 
 def job_state(job):
