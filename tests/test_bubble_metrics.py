@@ -79,3 +79,26 @@ def test_parabola_vertex_of_a_flat_noisy_maximum():
     assert abs(yf - 0.24) < 3e-5
     tm, ym = parabola_extremum(t, -y, int(np.argmin(-y)), 0.1)  # a minimum the same way
     assert abs(tm - tf) < 1e-12 and abs(ym + yf) < 1e-12
+
+
+def test_contour_length_of_a_circle_and_a_saddle():
+    """probes.contour_length (the 2D circularity's perimeter, marching squares over the
+    quads with corners on both sides): a circle's 2 pi R within 0.2% at 12 cells a radius,
+    the owned quads only (a quad whose lower-left corner is a ghost adds nothing), and a
+    saddle quad's two segments."""
+    from hybrid_mp.core.probes import contour_length
+
+    h, R, n = 0.1, 1.2, 40
+    x = (np.arange(n + 2) - 0.5) * h - 0.5 * n * h  # one ghost either side
+    X, Y = np.meshgrid(x, x, indexing="xy")
+    phi = (np.hypot(X, Y) - R)[None]
+    length = contour_length(phi, (1, 1, 0), (n, n, 1), h)
+    assert abs(length / (2 * np.pi * R) - 1) < 2e-3
+    # the right half of the block as owned: half the circle (one column of quads either way)
+    half = contour_length(phi, (1 + n // 2, 1, 0), (n // 2, n, 1), h)
+    assert abs(half / length - 0.5) < 0.05
+    # one saddle quad, corners + - / - +, crossed at its edges' midpoints: two segments of
+    # sqrt(1/2) h whichever corners they cut off
+    q = np.array([[[1.0, -1.0], [-1.0, 1.0]]])
+    q = np.pad(q, ((0, 0), (0, 1), (0, 1)), mode="edge")  # the quad's upper corners: ghosts
+    assert np.isclose(contour_length(q, (0, 0, 0), (1, 1, 1), h), 2 * np.sqrt(0.5) * h)

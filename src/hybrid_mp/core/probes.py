@@ -36,15 +36,14 @@ class BubbleMetrics:
         phi = state.fields["phi"]
         own = g.cells.owned
         h = g.h
-        air = 1.0 - heaviside_water(phi.data, h)[own]
+        air = 1.0 - heaviside_water(phi.owned, h)  # element by element: the owned cells only
         X, Y, Z = g.coordinates(g.cells, ghosted=False)
         v = state.velocity.cell_centered()[..., 1]
-        eps = HALF_WIDTH * h
-        p = phi.owned
-        delta = np.where(np.abs(p) < eps, (1 + np.cos(np.pi * p / eps)) / (2 * eps), 0.0)
         if g.dim == 2:
             surf = contour_length(phi.data, g.cells.owned_offset, g.cells.own_shape, h) / h**2
         else:
+            eps, p = HALF_WIDTH * h, phi.owned
+            delta = np.where(np.abs(p) < eps, (1 + np.cos(np.pi * p / eps)) / (2 * eps), 0.0)
             surf = (delta * _gradient_norm(phi.data, h)[own]).sum()
         frac = dual_air_fraction(phi.data, g.cells.owned_offset, g.cells.own_shape, g.dim)
         v_dual = _dual_vertical_velocity(state.velocity, g)
@@ -93,6 +92,11 @@ def contour_length(a, offset, own, h):
     p10 = q[oy:oy + ny, ox + 1:ox + nx + 1]
     p01 = q[oy + 1:oy + ny + 1, ox:ox + nx]
     p11 = q[oy + 1:oy + ny + 1, ox + 1:ox + nx + 1]
+    # only the quads with corners on both sides (the others hold no contour): the same values
+    # in the same order below, so the same sums, at the cost of the band instead of the block
+    s00, s10, s01, s11 = p00 > 0, p10 > 0, p01 > 0, p11 > 0
+    mixed = (s00 != s10) | (s10 != s11) | (s01 != s11) | (s00 != s01)
+    p00, p10, p01, p11 = p00[mixed], p10[mixed], p01[mixed], p11[mixed]
 
     def cross(a0, a1):
         """Fraction along the edge a0 -> a1 of its zero crossing, nan if none."""
