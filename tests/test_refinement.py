@@ -306,3 +306,33 @@ def test_face_coefficients_equal_their_definition_bit_for_bit(dim, levels):
     z.flat[4] = np.nan
     for a in (z, z[..., 1:], z[0]):
         np.testing.assert_array_equal(heaviside_water(a, h), formula(a, h))
+
+
+def test_pad_edge_is_numpys_edge_pad():
+    """grid.pad_edge (the mask's block arrays, cells_beside_faces, phase._rows_beside)
+    returns np.pad(mode="edge")'s array: values, corners, dtype, on degenerate axes too."""
+    from hybrid_mp.core.grid import pad_edge
+
+    rng = np.random.default_rng(3)
+    for shape in ((1, 12, 7), (5, 6, 7), (1, 1, 4)):
+        a = rng.standard_normal(shape)
+        for widths in (((0, 0), (0, 0), (1, 1)), ((0, 0), (1, 1), (0, 0)), ((0, 1),) * 3,
+                       ((2, 1), (0, 3), (1, 2))):
+            for arr in (a, a > 0):
+                got, want = pad_edge(arr, widths), np.pad(arr, widths, mode="edge")
+                assert got.dtype == want.dtype
+                assert np.array_equal(got, want)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_cells_beside_one_face_are_the_arrays_values(dim):
+    """Grid.cells_beside_face (the flow's fastest-face figures) reads what
+    cells_beside_faces puts at that face, at every face of every axis, edges included."""
+    from hybrid_mp.core.grid import Grid
+
+    g = Grid((1.0,) * (dim - 1) + (0.5,), 6, ghost=2)
+    a = np.random.default_rng(5).standard_normal(g.cells.ghost_shape[::-1])
+    for d in range(dim):
+        below, above = g.cells_beside_faces(a, d)
+        for idx in np.ndindex(below.shape):
+            assert g.cells_beside_face(a, d, idx) == (below[idx], above[idx])

@@ -211,12 +211,22 @@ class Grid:
         ax = 2 - d
         pad = [(0, 0)] * 3
         pad[ax] = (1, 1)
-        p = np.pad(a, pad, mode="edge")  # padded index = cell local index + 1
+        p = pad_edge(a, pad)  # padded index = cell local index + 1
         off = self.faces[d].ghost_start[d] - self.cells.ghost_start[d]
         n = self.faces[d].ghost_shape[d]
         lo, hi = [slice(None)] * 3, [slice(None)] * 3
         lo[ax], hi[ax] = slice(off, off + n), slice(off + 1, off + n + 1)
         return p[tuple(lo)], p[tuple(hi)]
+
+    def cells_beside_face(self, a, d, idx):
+        """cells_beside_faces(a, d) at the one face `idx` ((z, y, x) in faces[d]'s ghosted
+        block): its two values, without the two arrays."""
+        ax, off = 2 - d, self.faces[d].ghost_start[d] - self.cells.ghost_start[d]
+        last = a.shape[ax] - 1
+        lo, hi = list(idx), list(idx)
+        lo[ax] = min(max(idx[ax] + off - 1, 0), last)
+        hi[ax] = min(max(idx[ax] + off, 0), last)
+        return a[tuple(lo)], a[tuple(hi)]
 
     def local_origin(self, layout):
         """Physical position of the ghosted block's point (0, 0, 0) of `layout`, (x, y, z)."""
@@ -459,6 +469,23 @@ class MACVelocity:
         """Global max over axes and faces of |u_d|: it bounds a back-trace's reach per axis."""
         local = max(float(np.abs(c.owned).max(initial=0.0)) for c in self.components)
         return self.grid.comm.allreduce(local, op=_mpi_max())
+
+
+def pad_edge(a, widths):
+    """np.pad(a, widths, mode="edge") for a 3-axis array, the same array (values are copies),
+    without np.pad's Python set-up, which cost more than the copy on a 2D step's small
+    arrays (3,364 calls, 0.45 s of a Hysing 1/40 run, docs/performance.md)."""
+    shape = tuple(n + lo + hi for n, (lo, hi) in zip(a.shape, widths))
+    out = np.empty(shape, dtype=a.dtype)
+    out[tuple(slice(lo, lo + n) for n, (lo, _) in zip(a.shape, widths))] = a
+    # axis by axis, each over the whole extent of the others: the corners come out as np.pad's
+    for ax, ((lo, hi), n) in enumerate(zip(widths, a.shape)):
+        head = (slice(None),) * ax
+        if lo:
+            out[head + (slice(0, lo),)] = out[head + (slice(lo, lo + 1),)]
+        if hi:
+            out[head + (slice(lo + n, lo + n + hi),)] = out[head + (slice(lo + n - 1, lo + n),)]
+    return out
 
 
 def _mpi_max():

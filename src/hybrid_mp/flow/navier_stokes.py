@@ -206,11 +206,11 @@ class TwoPhaseFlow(Stage):
             lay = g.faces[d]
             ox, oy, oz = lay.owned_offset
             idx = (k + oz, j + oy, i + ox)
-            below, above = g.cells_beside_faces(phi.data, d)
+            below, above = g.cells_beside_face(phi.data, d, idx)
             x = [g.origin[e] + (lay.own_start[e] + (i, j, k)[e] + lay.stagger[e]) * g.h
                  for e in range(g.dim)] + [0.0] * (3 - g.dim)
             best = (float(u[k, j, i]), float(comp.data[idx]), d, *x,
-                    float(1.0 / beta[d][idx]), float(0.5 * (below[idx] + above[idx]) / g.h))
+                    float(1.0 / beta[d][idx]), float(0.5 * (below + above) / g.h))
         everyone = g.comm.allgather(best)
         top = max(range(len(everyone)), key=lambda r: (everyone[r][0], -r))
         if everyone[top][0] < 0:

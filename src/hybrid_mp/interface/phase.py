@@ -3,6 +3,7 @@ smeared Heaviside, the water volume and the projection's face coefficients 1/rho
 
 import numpy as np
 
+from hybrid_mp.core.grid import pad_edge
 from hybrid_mp.errors import UsageError
 
 # Half-width of the smeared Heaviside, in cells of the grid phi lives on.
@@ -49,7 +50,7 @@ def _rows_beside(a, e):
     ax, n = 2 - e, a.shape[2 - e]
     pad = [(0, 0)] * 3
     pad[ax] = (1, 1)
-    q = np.pad(a, pad, mode="edge")
+    q = pad_edge(a, pad)
     below, above = [slice(None)] * 3, [slice(None)] * 3
     below[ax], above[ax] = slice(0, n), slice(2, n + 2)
     return q[tuple(below)], q[tuple(above)]

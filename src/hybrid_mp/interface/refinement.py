@@ -46,6 +46,7 @@ scatters that every rank reaches, with or without interface).
 
 import numpy as np
 
+from hybrid_mp.core.grid import pad_edge
 from hybrid_mp.interface.phase import heaviside_water
 from hybrid_mp.kernels import NO_MASK
 from hybrid_mp.kernels import refinement as K
@@ -256,7 +257,7 @@ class Refinement:
 
     def _block_array(self, data):
         """uint8 activity of the ghosted tiles plus one upper layer per axis."""
-        a = np.pad(data > 0.5, [(0, 1)] * 3, mode="edge")
+        a = pad_edge(data > 0.5, [(0, 1)] * 3)
         return np.ascontiguousarray(a.astype(np.uint8))
 
     def leaf_cells(self, p=0):
