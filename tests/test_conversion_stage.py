@@ -247,6 +247,36 @@ def test_a_written_cluster_is_what_the_reinitialisation_keeps(tmp_path):
     assert moved < 1e-3
 
 
+@pytest.mark.parametrize("hold", [True, False])
+def test_a_written_cluster_keeps_its_air_over_the_next_steps(tmp_path, hold):
+    """The CLUSTER written in step 1 holds its bubbles' air within 2% after each of the next 2
+    steps with conversion.hold (each search shifts a pocket's phi until it holds its air of the
+    last search again); without it the level set's advection and reinitialisation take about
+    5% of this 3.2-cell pocket a step (0.941 after step 2 at bb88771)."""
+    from hybrid_mp import api
+    from hybrid_mp.interface.pockets import find_pockets
+
+    config = api.scene("pour", _parsed([*CLUSTER, f"conversion.hold={str(hold).lower()}"]))
+    with api.Run(config, tmp_path) as r:
+        conv = next(s for s in r.sim.stages if s.name == "conversion")
+        r.advance(1)
+        bubble_air = conv.figures()["to_levelset_air"]
+        kept = []
+        for _ in range(2):
+            r.advance(1)
+            kept.append(find_pockets(r.state.interface.phi_leaf, conv.open_faces)
+                        .table["volume"].sum() / bubble_air)
+        fig = conv.figures()
+    print(f"hold={hold}: pocket air / bubble air after steps 2, 3: {kept}; held_air_total "
+          f"{fig['held_air_total']:.3e}")
+    if hold:
+        assert all(abs(k - 1.0) < 0.02 for k in kept)
+        assert fig["held_air_total"] > 0.0
+    else:
+        assert kept[0] < 0.98
+        assert fig["held_air_total"] == 0.0
+
+
 def test_a_cluster_at_the_surface_stays_sph(tmp_path):
     """The CLUSTER's bubbles born just under the surface (0.2-1.8 cells deep): their supports
     reach the open air's smeared band, where eq. 14 would blow the thin water above them away
@@ -312,7 +342,7 @@ def test_bad_conversion_keys_are_one_line_errors():
 def test_with_conversion_off_the_bubble_stage_never_writes_phi(tmp_path):
     """The cluster case with conversion.enabled = false (the all-SPH baseline): phi_leaf is the
     same before and after the bubble stage in every step, and the bubbles stay SPH; with the
-    conversion on, the conversion stage (only) writes it."""
+    conversion on, the conversion stage (only) writes it (the cluster, then the hold)."""
     from hybrid_mp import api
 
     for enabled in (False, True):
@@ -332,7 +362,9 @@ def test_with_conversion_off_the_bubble_stage_never_writes_phi(tmp_path):
             count = state.particles["bubbles"].count
         print(enabled, writes, count)
         assert "bubbles" not in writes and "flow" not in writes
-        assert writes.get("conversion", 0) == (1 if enabled else 0)
+        # on: the cluster's write in step 1, then conversion.hold's shift of its pocket in
+        # steps 2 and 3 (the level set changed its air in between)
+        assert writes.get("conversion", 0) == (3 if enabled else 0)
         assert count == (0 if enabled else 40)
 
 
@@ -366,7 +398,7 @@ def test_a_restart_across_a_conversion_equals_the_uninterrupted_run(tmp_path):
         assert np.array_equal(a["particles"]["bubbles"][col], b["particles"]["bubbles"][col]), col
     rows_a, rows_b = diagnostics(tmp_path / "whole"), diagnostics(tmp_path / "part")
     keys = [k for k in rows_a[0] if k.startswith("conversion.") and k != "conversion.wall"]
-    assert len(keys) == 35
+    assert len(keys) == 37
     assert [[r[k] for k in keys] for r in rows_a] == [[r[k] for k in keys] for r in rows_b]
     assert sum(int(r["conversion.to_levelset"]) for r in rows_a[1:]) == 1
     assert rows_a[-1]["conversion.to_levelset_total"] == "1"

@@ -131,16 +131,21 @@ BURST = "burst_bubbles"  # the hand-over the bubble stage puts its burst bubbles
 TOTALS = ("created_air_total", "burst_air_total", "absorbed_air_total", "to_levelset_air_total",
           "to_bubbles_air_total", "air_error_total", "to_levelset_total", "to_bubbles_total",
           "absorbed_total", "burst_total", "formed_air_total", "vented_air_total",
-          "levelset_air_total", "band_air_total")
+          "levelset_air_total", "band_air_total", "held_air_total")
 STEP = ("searched", "burst", "burst_air", "absorbed", "absorbed_air", "to_levelset",
         "to_levelset_air", "refused", "to_bubbles", "to_bubbles_air", "levelset_air_change",
-        "air_error", "formed_air", "vented_air", "band_air", "levelset_air", "momentum")
+        "air_error", "formed_air", "vented_air", "band_air", "levelset_air", "held_air",
+        "momentum")
 KEYS = ("searched", "pockets", "pocket_air", "bubble_air", "created_air_total", "burst",
         "burst_air", "absorbed", "absorbed_air", "to_levelset", "to_levelset_air", "refused",
         "to_bubbles", "to_bubbles_air", "levelset_air_change", "air_error", "formed_air",
-        "vented_air", "band_air", "levelset_air", *TOTALS[1:], "entrained_air", "momentum")
+        "vented_air", "band_air", "levelset_air", "held_air", *TOTALS[1:], "entrained_air",
+        "momentum")
 # what a leaf cell was at the last search (the field "pocket_class", checkpointed)
+# (a pocket cell holds POCKET_CELL + its pocket's label then: the hold matches pockets by it)
 WATER_CELL, OPEN_CELL, POCKET_CELL = 0.0, 1.0, 2.0
+HOLD_SHIFT = 0.5  # the hold shifts a pocket's phi by at most this many leaf cells
+HOLD_TOL = 1e-9  # ... until its air is its air at the last search to this fraction
 
 
 def _mpi():
@@ -156,6 +161,7 @@ class Conversion(Stage):
         c = config["conversion"]
         self.every = c["every"]
         self.to_levelset, self.to_bubbles = c["to_levelset"], c["to_bubbles"]
+        self.hold = c["hold"]
         self.support = config["bubbles"]["support"]
         self.rho_w, self.rho_a = config["fluid"]["rho_water"], config["fluid"]["rho_air"]
         self.rule = config["pressure"]["density"]
@@ -201,12 +207,14 @@ class Conversion(Stage):
             for key in TOTALS:
                 state.meta[f"conversion_{key}"] = 0.0
             pockets = self._pockets()
-            self.previous.owned[...] = _classes(pockets.labels)
+            self.previous.owned[...] = _cells(pockets.labels)
+            state.meta["conversion_held"] = _held(pockets.table)
             state.meta["conversion_pockets"] = float(len(pockets.table))
             state.meta["conversion_pocket_air"] = float(pockets.table["volume"].sum())
             state.meta["conversion_bubble_air"] = self._bubble_air()
         for key in TOTALS:  # a checkpoint of a version without some of the sums
             state.meta.setdefault(f"conversion_{key}", 0.0)
+        state.meta.setdefault("conversion_held", np.zeros((0, 2)))  # (nothing to hold then)
         self._figures = self._measure(state, {}, state.meta["conversion_bubble_air"])
 
     # -- one step --------------------------------------------------------------------------
@@ -227,7 +235,8 @@ class Conversion(Stage):
         bubble_air_after = self._bubble_air()
         meta["conversion_bubble_air"] = bubble_air_after
         for key in ("burst_air", "absorbed_air", "to_levelset_air", "to_bubbles_air",
-                    "air_error", "formed_air", "vented_air", "band_air", "levelset_air"):
+                    "air_error", "formed_air", "vented_air", "band_air", "levelset_air",
+                    "held_air"):
             meta[f"conversion_{key}_total"] += step[key]
         for key in ("to_levelset", "to_bubbles", "absorbed", "burst"):
             meta[f"conversion_{key}_total"] += step[key]
@@ -240,9 +249,15 @@ class Conversion(Stage):
         lay = self.leaf.cells
         pockets = self._pockets()
         table, labels = pockets.table, pockets.labels
-        out = {"searched": 1.0}
+        out = {"searched": 1.0, "held_air": 0.0}
         classes = _classes(labels)
         out.update(self._pocket_budget(state.meta, phi.owned, labels, classes, table))
+        owned = lay.owned
+        work = _Work(phi, owned)  # the ghosted block copied on the first write
+        held_cells = np.empty(0, np.int64)
+        if self.hold:  # 1b. each pocket back to the air it held at the last search
+            table, out["held_air"], held_cells = self._hold(state.meta, work, labels, table)
+            out["levelset_air"] += out["held_air"]
         state.meta["conversion_pockets"] = float(len(table))
         state.meta["conversion_pocket_air"] = float(table["volume"].sum())
         # 2. burst bubbles in a pocket are absorbed, the others burst
@@ -257,8 +272,6 @@ class Conversion(Stage):
         a_air = bubble_air(absorbed["radius"], dim)
         out["absorbed_air"] = float(a_air.sum())
         p_in = self.rho_a * (a_air[:, None] * absorbed["velocity"]).sum(axis=0)
-        owned = lay.owned
-        work = _Work(phi, owned)  # the ghosted block copied on the first write
         # 3. level set -> SPH: small pockets (with what was absorbed into them)
         small = table[table["diameter"] < self.to_bubbles * h]
         new_pos, new_rad, pocket_air, turned = self._pockets_to_bubbles(work, labels, small,
@@ -295,19 +308,29 @@ class Conversion(Stage):
         if len(written):
             now = work.owned_values(written)
             classes.reshape(-1)[written[now > -HALF_WIDTH * h]] = POCKET_CELL
-        self.previous.owned[...] = classes
         # 5., 6. write, reseed, momentum; then the bubbles made from pockets
         new_vel = self._add_bubbles(new_pos, new_rad)
         p_out = self.rho_a * (bubble_air(new_rad, dim)[:, None] * new_vel).sum(axis=0)
-        candidates = np.union1d(turned, written)
+        candidates = np.union1d(np.union1d(turned, written), held_cells)
         out["levelset_air_change"] = self._write(state, work, candidates, lay, p_in - p_out)
+        if not self.hold:
+            self.previous.owned[...] = classes
+        elif comm.allreduce(len(written)):  # the written air's pockets, as the next search sees them
+            after = self._pockets()
+            self.previous.owned[...] = _cells(after.labels)
+            state.meta["conversion_held"] = _held(after.table)
+        else:  # the pockets that stay (after the hold) are the search's
+            cells = _cells(labels)
+            cells.reshape(-1)[turned] = WATER_CELL
+            self.previous.owned[...] = cells
+            state.meta["conversion_held"] = _held(table[table["diameter"] >= self.to_bubbles * h])
         out["momentum"] = float(np.linalg.norm((p_in - p_out)[:dim]))
         # the pockets after the writes (until the next search): those that stayed, with the air
         # written into them, and the clusters as pockets of their own
         state.meta["conversion_pockets"] += out["to_levelset"] - out["to_bubbles"]
         state.meta["conversion_pocket_air"] += out["to_levelset_air"] + into_levelset - held
         out["air_error"] = out["levelset_air_change"] - (
-            out["to_levelset_air"] + into_levelset - out["to_bubbles_air"])
+            out["to_levelset_air"] + into_levelset - out["to_bubbles_air"] + out["held_air"])
         return out
 
     def _pockets_to_bubbles(self, work, labels, small, absorbed, a_air):
@@ -335,7 +358,7 @@ class Conversion(Stage):
             xyz[:, d] = self.leaf.origin[d] + (idx + lay.stagger[d]) * h
         extra = np.array([float(a_air[absorbed["label"] == label].sum())
                           for label in small["label"]])
-        values = phi[kji]
+        values = work.owned_values(cells)  # (after the hold)
         pos, which, gone = pockets_to_bubbles(values, owner, gid, xyz, small["volume"] + extra,
                                               h, dim, self.r_max_cells * h, self.grid.comm)
         per = np.bincount(which, minlength=len(small))
@@ -358,15 +381,88 @@ class Conversion(Stage):
         def air(cells):  # the smeared air of those cells (only theirs is computed)
             return self._sum(float((1.0 - heaviside_water(phi[cells], self.h)).sum()))
 
-        vented = air((prev == POCKET_CELL) & (classes == OPEN_CELL)) * self.h**self.dim
-        mine = np.unique(labels[(prev == OPEN_CELL) & (labels >= 0)])
-        comm = self.grid.comm
-        pinched = np.unique(np.concatenate(comm.allgather(mine))) if comm.size > 1 else mine
-        new = np.isin(labels, pinched) & (prev != POCKET_CELL)
+        vented = air((prev >= POCKET_CELL) & (classes == OPEN_CELL)) * self.h**self.dim
+        pinched = self._formed_labels(labels)
+        new = np.isin(labels, pinched) & (prev < POCKET_CELL)
         formed = air(new) * self.h**self.dim
         change = float(table["volume"].sum()) - meta["conversion_pocket_air"]
         return {"vented_air": vented, "formed_air": formed,
                 "levelset_air": change + vented - formed}
+
+    def _formed_labels(self, labels):
+        """Collective: the pockets (labels, all ranks) holding a cell that was open air at the
+        last search: pinched off from the atmosphere since."""
+        mine = np.unique(labels[(self.previous.owned == OPEN_CELL) & (labels >= 0)])
+        comm = self.grid.comm
+        return np.unique(np.concatenate(comm.allgather(mine))) if comm.size > 1 else mine
+
+    def _hold(self, meta, work, labels, table):
+        """Collective: step 1b (conversion.hold). Every pocket that is what one or more pockets
+        of the last search became (their cells, class POCKET_CELL + label then, now lie in this
+        pocket, in water or nowhere else: none in open air, none in another pocket) and holds
+        no cell that was open air then gets its phi shifted by one constant (|shift| <=
+        HOLD_SHIFT h, bisected on all of them at once, one allreduce an iteration) on its
+        labelled cells until its smeared air is theirs after that search's conversions
+        (meta "conversion_held"): the level set's advection and reinitialisation change small
+        pockets by some percent a step, and the air must be the flow's. Pockets that split,
+        merge with the atmosphere or were pinched off keep what the level set made. Returns
+        (the table with the held pockets' volume and diameter, the air the hold added, the
+        flat indices of the owned cells it changed)."""
+        h, dim, comm = self.h, self.dim, self.grid.comm
+        MPI = _mpi()
+        prev = self.previous.owned
+        then = prev >= POCKET_CELL
+        pairs = np.unique(np.stack([(prev[then] - POCKET_CELL).astype(np.int64), labels[then]],
+                                   axis=1), axis=0).reshape(-1, 2)
+        if comm.size > 1:
+            pairs = np.unique(np.concatenate(comm.allgather(pairs)), axis=0).reshape(-1, 2)
+        held = meta["conversion_held"].reshape(-1, 2)
+        old, now = pairs[:, 0], pairs[:, 1]
+        # a pocket of then that reaches the open air or two pockets now holds nothing
+        into = now >= 0
+        split = np.unique(old[now == OPEN])
+        olds, n_into = np.unique(old[into], return_counts=True)
+        split = np.union1d(split, olds[n_into > 1])
+        bad_old = np.union1d(split, np.setdiff1d(old, held[:, 0].astype(np.int64)))
+        good = into & ~np.isin(old, bad_old)
+        bad_now = np.union1d(now[into & ~good], self._formed_labels(labels))
+        chosen = np.setdiff1d(np.unique(now[good]), bad_now)
+        chosen = chosen[np.isin(chosen, table["label"])]
+        if not len(chosen):
+            return table, 0.0, np.empty(0, np.int64)
+        go, gn = old[good], now[good]
+        keep = np.isin(gn, chosen)
+        target = np.bincount(np.searchsorted(chosen, gn[keep]),
+                             held[np.searchsorted(held[:, 0], go[keep]), 1], len(chosen))
+        flat = labels.reshape(-1)
+        cells = np.flatnonzero(np.isin(flat, chosen))
+        owner = np.searchsorted(chosen, flat[cells])
+        values = work.owned_values(cells)
+
+        def air(shift):
+            a = np.bincount(owner, 1.0 - heaviside_water(values + shift[owner], h), len(chosen))
+            out = np.empty_like(a)
+            comm.Allreduce(a, out, op=MPI.SUM)
+            return out * h**dim
+
+        lo, hi = np.full(len(chosen), -HOLD_SHIFT * h), np.full(len(chosen), HOLD_SHIFT * h)
+        shift = np.zeros(len(chosen))
+        first = a = air(shift)
+        for _ in range(60):  # the same iterations on every rank (a is reduced)
+            if np.all(np.abs(a - target) <= HOLD_TOL * target):
+                break
+            low = a < target
+            lo[low], hi[~low] = shift[low], shift[~low]
+            shift = 0.5 * (lo + hi)
+            a = air(shift)
+        moved = shift[owner] != 0.0
+        if moved.any():  # (a step that holds nothing copies nothing)
+            work.set_owned(cells[moved], values[moved] + shift[owner][moved])
+        rows = np.searchsorted(table["label"], chosen)
+        table = table.copy()
+        table["volume"][rows] = a
+        table["diameter"][rows] = equivalent_diameter(a, dim)
+        return table, float((a - first).sum()), cells[moved]
 
     def _clusters_to_phi(self, work, owned, lay, pocket_labels):
         """Collective: write the clusters above to_levelset into `work` (`transfer.
@@ -602,6 +698,18 @@ def _near_open(labels, shape, owned):
     out = np.zeros(shape, dtype=bool)
     out[owned] = labels == OPEN
     return out
+
+
+def _cells(labels):
+    """pocket_class from the pockets' labels: WATER_CELL, OPEN_CELL, or POCKET_CELL + the
+    pocket's label (exact in a float64 up to 2^53 cells)."""
+    return np.where(labels >= 0, POCKET_CELL + labels, np.where(labels == OPEN, OPEN_CELL,
+                                                                 WATER_CELL))
+
+
+def _held(table):
+    """meta "conversion_held": (label, air) of each pocket, what the hold keeps it at."""
+    return np.stack([table["label"].astype(float), table["volume"]], axis=1)
 
 
 def _classes(labels):
