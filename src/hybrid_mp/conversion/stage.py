@@ -389,6 +389,17 @@ class Conversion(Stage):
         return {"vented_air": vented, "formed_air": formed,
                 "levelset_air": change + vented - formed}
 
+    def _sum_by(self, values, keys, which):
+        """Collective: the sums of `values` (owned cells) by `keys` for each of `which`
+        (sorted; the same on every rank), reduced over ranks."""
+        at = np.searchsorted(which, keys)
+        mine = at < len(which)
+        mine[mine] = which[at[mine]] == keys[mine]
+        out = np.bincount(at[mine], values[mine], len(which))
+        if self.grid.comm.size > 1:
+            self.grid.comm.Allreduce(_mpi().IN_PLACE, out)
+        return out
+
     def _formed_labels(self, labels):
         """Collective: the pockets (labels, all ranks) holding a cell that was open air at the
         last search: pinched off from the atmosphere since."""
@@ -397,17 +408,19 @@ class Conversion(Stage):
         return np.unique(np.concatenate(comm.allgather(mine))) if comm.size > 1 else mine
 
     def _hold(self, meta, work, labels, table):
-        """Collective: step 1b (conversion.hold). Every pocket that is what one or more pockets
-        of the last search became (their cells, class POCKET_CELL + label then, now lie in this
-        pocket, in water or nowhere else: none in open air, none in another pocket) and holds
-        no cell that was open air then gets its phi shifted by one constant (|shift| <=
-        HOLD_SHIFT h, bisected on all of them at once, one allreduce an iteration) on its
-        labelled cells until its smeared air is theirs after that search's conversions
-        (meta "conversion_held"): the level set's advection and reinitialisation change small
-        pockets by some percent a step, and the air must be the flow's. Pockets that split,
-        merge with the atmosphere or were pinched off keep what the level set made. Returns
-        (the table with the held pockets' volume and diameter, the air the hold added, the
-        flat indices of the owned cells it changed)."""
+        """Collective: step 1b (conversion.hold). The pockets of the last search (each cell's
+        class then is POCKET_CELL + its label) and of now are joined into groups through the
+        cells they share (a pocket that moved on, merged or split stays in one group). Each
+        group gets its pockets' phi shifted by one constant on their labelled cells (|shift| <=
+        HOLD_SHIFT h, bisected on all groups at once, one allreduce an iteration) until their
+        smeared air is what its pockets of then held after that search's conversions (meta
+        "conversion_held"), less what the budget counts as vented (the air now in open-air
+        cells that were their cells), plus what it counts as formed (the air of a pocket
+        pinched off from the open air outside the pocket cells of then): the level set's
+        advection and reinitialisation change small pockets by some percent a step, and the
+        air must be the flow's. A pocket of then that is water or open air now has nothing to
+        hold it. Returns (the table with the held pockets' volume and diameter, the air the
+        hold added, the flat indices of the owned cells it changed)."""
         h, dim, comm = self.h, self.dim, self.grid.comm
         MPI = _mpi()
         prev = self.previous.owned
@@ -417,37 +430,47 @@ class Conversion(Stage):
         if comm.size > 1:
             pairs = np.unique(np.concatenate(comm.allgather(pairs)), axis=0).reshape(-1, 2)
         held = meta["conversion_held"].reshape(-1, 2)
-        old, now = pairs[:, 0], pairs[:, 1]
-        # a pocket of then that reaches the open air or two pockets now holds nothing
-        into = now >= 0
-        split = np.unique(old[now == OPEN])
-        olds, n_into = np.unique(old[into], return_counts=True)
-        split = np.union1d(split, olds[n_into > 1])
-        bad_old = np.union1d(split, np.setdiff1d(old, held[:, 0].astype(np.int64)))
-        good = into & ~np.isin(old, bad_old)
-        bad_now = np.union1d(now[into & ~good], self._formed_labels(labels))
-        chosen = np.setdiff1d(np.unique(now[good]), bad_now)
-        chosen = chosen[np.isin(chosen, table["label"])]
-        if not len(chosen):
+        into = pairs[:, 1] >= 0
+        comp, olds, nows = _components(pairs[into])
+        # a group that holds a pocket of then without a target (a restart of an older
+        # version) keeps what the level set made
+        bad_comp = comp["old"][~np.isin(olds, held[:, 0])]
+        ok_now = ~np.isin(comp["now"], bad_comp)
+        if not ok_now.any():
             return table, 0.0, np.empty(0, np.int64)
-        go, gn = old[good], now[good]
-        keep = np.isin(gn, chosen)
-        target = np.bincount(np.searchsorted(chosen, gn[keep]),
-                             held[np.searchsorted(held[:, 0], go[keep]), 1], len(chosen))
+        groups, group_of_now = np.unique(comp["now"][ok_now], return_inverse=True)
+        chosen = nows[ok_now]  # sorted
+        ok_old = np.isin(comp["old"], groups)
+        old_group = np.searchsorted(groups, comp["old"][ok_old])
+        target = np.bincount(old_group, held[np.searchsorted(held[:, 0], olds[ok_old]), 1],
+                             len(groups))
+        # what the budget counts apart: the air now in open-air cells that were a group's
+        # pocket cells (vented), and the air of its pockets pinched off from the open air
+        # outside the pocket cells of then (formed): the target is what stays in the water
+        vent = then & (labels == OPEN)
+        vented = self._sum_by(_air_fraction(work, vent, h),
+                              (prev[vent] - POCKET_CELL).astype(np.int64), olds[ok_old])
+        target -= np.bincount(old_group, vented, len(groups)) * h**dim
+        formed = self._formed_labels(labels)
+        swept = (prev < POCKET_CELL) & np.isin(labels, formed)
+        target += np.bincount(group_of_now, self._sum_by(_air_fraction(work, swept, h),
+                                                         labels[swept], chosen),
+                              len(groups)) * h**dim
         flat = labels.reshape(-1)
         cells = np.flatnonzero(np.isin(flat, chosen))
-        owner = np.searchsorted(chosen, flat[cells])
+        owner = group_of_now[np.searchsorted(chosen, flat[cells])]
         values = work.owned_values(cells)
 
         def air(shift):
-            a = np.bincount(owner, 1.0 - heaviside_water(values + shift[owner], h), len(chosen))
+            a = np.bincount(owner, 1.0 - heaviside_water(values + shift[owner], h), len(groups))
             out = np.empty_like(a)
             comm.Allreduce(a, out, op=MPI.SUM)
             return out * h**dim
 
-        lo, hi = np.full(len(chosen), -HOLD_SHIFT * h), np.full(len(chosen), HOLD_SHIFT * h)
-        shift = np.zeros(len(chosen))
+        lo, hi = np.full(len(groups), -HOLD_SHIFT * h), np.full(len(groups), HOLD_SHIFT * h)
+        shift = np.zeros(len(groups))
         first = a = air(shift)
+        target = np.where(target > 0.0, target, first)  # (all vented: nothing to hold)
         for _ in range(60):  # the same iterations on every rank (a is reduced)
             if np.all(np.abs(a - target) <= HOLD_TOL * target):
                 break
@@ -458,10 +481,15 @@ class Conversion(Stage):
         moved = shift[owner] != 0.0
         if moved.any():  # (a step that holds nothing copies nothing)
             work.set_owned(cells[moved], values[moved] + shift[owner][moved])
+        # each held pocket's own air after the shift (a group's pockets share one shift)
+        mine = np.bincount(np.searchsorted(chosen, flat[cells]),
+                           1.0 - heaviside_water(values + shift[owner], h), len(chosen))
+        each = np.empty_like(mine)
+        comm.Allreduce(mine, each, op=MPI.SUM)
         rows = np.searchsorted(table["label"], chosen)
         table = table.copy()
-        table["volume"][rows] = a
-        table["diameter"][rows] = equivalent_diameter(a, dim)
+        table["volume"][rows] = each * h**dim
+        table["diameter"][rows] = equivalent_diameter(table["volume"][rows], dim)
         return table, float((a - first).sum()), cells[moved]
 
     def _clusters_to_phi(self, work, owned, lay, pocket_labels):
@@ -698,6 +726,29 @@ def _near_open(labels, shape, owned):
     out = np.zeros(shape, dtype=bool)
     out[owned] = labels == OPEN
     return out
+
+
+def _air_fraction(work, mask, h):
+    """The smeared air fraction of the owned cells of `mask` in `work` (C order)."""
+    return 1.0 - heaviside_water(work.owned_values(np.flatnonzero(mask)), h)
+
+
+def _components(pairs):
+    """The groups of pockets then and now (rows (label then, label now) of the cells they
+    share, the same on every rank) joined through shared cells: ({"old": group of each
+    pocket then, "now": of each pocket now}, the labels then, the labels now), groups
+    numbered by their smallest pocket of then."""
+    olds, io = np.unique(pairs[:, 0], return_inverse=True)
+    nows, jn = np.unique(pairs[:, 1], return_inverse=True)
+    c_old = np.arange(len(olds))
+    while True:  # min-label propagation over the bipartite graph (a few rounds: pockets)
+        c_now = np.full(len(nows), len(olds))
+        np.minimum.at(c_now, jn, c_old[io])
+        c = c_old.copy()
+        np.minimum.at(c, io, c_now[jn])
+        if np.array_equal(c, c_old):
+            return {"old": c_old, "now": c_now}, olds, nows
+        c_old = c
 
 
 def _cells(labels):
