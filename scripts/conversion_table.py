@@ -11,7 +11,10 @@ entrained-air budget: the air at the start + what the bubble stage created (esca
 + what the level set pinched off (formed) + the smeared band's air that pockets turned into
 bubbles took beyond their labels (band) against what the pockets and bubbles hold plus what
 burst and vented; the difference is what the level set made or lost in the pockets
-(conversion.levelset_air_total), the drift, given as a share of the air that came in.
+(conversion.levelset_air_total), the drift, given as a share of the air that came in; then the
+drift at every `--every` seconds, with the air conversion.hold put back so far
+(conversion.held_air_total; not the drift a run without the hold would have: the held pockets
+are eroded again and again).
 """
 
 import argparse
@@ -85,6 +88,21 @@ def main():
               f"{float(last['conversion.entrained_air']) * 1e6:.4f} cm^3; the level set's "
               f"change of the pockets' air {drift * 1e6:+.4f} cm^3 = {100 * drift / came:+.2f}% "
               f"of what came in (goal: within 2%)")
+        print()
+        print("| t (s) | came in (cm^3) | drift (cm^3) | drift | put back by conversion.hold so far "
+              "(cm^3) |")
+        print("|---|---|---|---|---|")
+        t = args.every
+        while t <= float(on[-1]["time"]) + 1e-12:
+            a = at(on, t)
+            came = start + sum(float(a.get(f"conversion.{k}_air_total") or 0.0)
+                               for k in ("created", "formed", "band"))
+            drift = float(a["conversion.levelset_air_total"])
+            hold = float(a.get("conversion.held_air_total") or 0.0)
+            share = (lambda x: f"{100 * x / came:+.2f}%" if came > 0 else "-")
+            print(f"| {float(a['time']):.3f} | {came * 1e6:.1f} | {drift * 1e6:+.1f} | "
+                  f"{share(drift)} | {hold * 1e6:+.1f} |")
+            t += args.every
 
 
 if __name__ == "__main__":

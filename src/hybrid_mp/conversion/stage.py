@@ -5,6 +5,14 @@ Runs after the bubble stage, before the flow (conversion.enabled; needs bubbles.
 
 1. labels the level set's air pockets inside the water (`interface.pockets.find_pockets` on
    phi_leaf; open air is what touches a face with boundary kind "open");
+1b. (conversion.hold) puts every pocket back to the air it held at the last search
+   (`_hold`): the pockets of then and now are joined into groups through the cells they
+   share (each cell's class then is kept with its pocket's label), and each group's phi is
+   shifted by one constant on its labelled cells until its smeared air is its pockets' air
+   then (after that search's conversions), less what vented, plus what was pinched off from
+   the open air: the level set's advection and reinitialisation take some percent a step
+   of pockets a few cells across (about 5% of the test's fresh 3.2-cell pocket), which
+   without the hold was the whole of the air budget's drift (docs/conversion.md);
 2. sorts the bubbles the bubble stage removed this step because their centre was in air (hand-
    over "burst_bubbles", put by `Bubbles._burst`): in a pocket they are ABSORBED (their air is
    written into that pocket with eq. 14), elsewhere they BURST at the surface;
@@ -72,7 +80,7 @@ are running sums over the run, kept across restarts):
   levelset_air_change          the change of the level set's whole air (smeared measure) by
                                this step's writes
   air_error         levelset_air_change - (to_levelset_air + absorbed air that went into a
-                    pocket that stays - to_bubbles_air): what this step's conversions created
+                    pocket that stays - to_bubbles_air + held_air): what this step's writes created
                     (+) or lost (-) in the level set
   vented_air        air of pockets that joined the open air since the last search: the air
                     now in open-air cells that were pocket cells then (the field
@@ -85,11 +93,13 @@ are running sums over the run, kept across restarts):
   band_air          air the pockets turned into bubbles this step took from the water cells
                     of the smeared band beyond their labels (part of to_bubbles_air that no
                     pocket held: it enters the entrained air here)
-  levelset_air      the rest of the pockets' air change since the last search: what the level
-                    set's advection, reinitialisation and markers gained (+) or lost (-)
+  levelset_air      the rest of the pockets' air change since the last search, after this
+                    search's hold: what the level set's advection, reinitialisation and
+                    markers gained (+) or lost (-) that the hold did not put back
+  held_air          the air the hold added (+) or took (-) this step
   burst_air_total, absorbed_air_total, to_levelset_air_total, to_bubbles_air_total,
-  air_error_total, vented_air_total, formed_air_total, band_air_total, levelset_air_total
-                    the running sums of those
+  air_error_total, vented_air_total, formed_air_total, band_air_total, levelset_air_total,
+  held_air_total    the running sums of those
   to_levelset_total, to_bubbles_total, absorbed_total, burst_total  running counts
   entrained_air     pocket_air + bubble_air + burst_air_total + vented_air_total: the entrained
                     air there is plus what has left through the surface (absorbed air is
