@@ -327,7 +327,12 @@ class Conversion(Stage):
             self.previous.owned[...] = classes
         elif comm.allreduce(len(written)):  # the written air's pockets, as the next search sees them
             after = self._pockets()
-            self.previous.owned[...] = _cells(after.labels)
+            cells = _cells(after.labels)
+            # a pocket cell of the write that joined the open air (an absorption next to it)
+            # stays a pocket cell without a target: the next search counts it as vented
+            lost = (classes >= POCKET_CELL) & (after.labels < 0)
+            cells[lost] = POCKET_CELL + float(np.prod(self.leaf.n, dtype=np.int64))
+            self.previous.owned[...] = cells
             state.meta["conversion_held"] = _held(after.table)
         else:  # the pockets that stay (after the hold) are the search's
             cells = _cells(labels)
