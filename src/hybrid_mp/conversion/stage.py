@@ -330,7 +330,7 @@ class Conversion(Stage):
             cells = _cells(after.labels)
             # a pocket cell of the write that joined the open air (an absorption next to it)
             # stays a pocket cell without a target: the next search counts it as vented
-            lost = (classes >= POCKET_CELL) & (after.labels < 0)
+            lost = (classes >= POCKET_CELL) & (after.labels == OPEN)
             cells[lost] = POCKET_CELL + float(np.prod(self.leaf.n, dtype=np.int64))
             self.previous.owned[...] = cells
             state.meta["conversion_held"] = _held(after.table)
