@@ -67,6 +67,8 @@ PANELS = (
         Series("conversion.vented_air", "pockets vented to the open air, so far", "running total"),
         Series("conversion.levelset_air", "pocket air made (+) or lost (-) by the level set, so far",
                "running total"),
+        Series("conversion.held_air", "pocket air put back by conversion.hold, so far",
+               "running total"),
         Series("conversion.entrained_air", "entrained air, total"),
     )),
     ("per step", "count", (
