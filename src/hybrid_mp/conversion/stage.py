@@ -5,6 +5,14 @@ Runs after the bubble stage, before the flow (conversion.enabled; needs bubbles.
 
 1. labels the level set's air pockets inside the water (`interface.pockets.find_pockets` on
    phi_leaf; open air is what touches a face with boundary kind "open");
+1b. (conversion.hold) puts every pocket back to the air it held at the last search
+   (`_hold`): the pockets of then and now are joined into groups through the cells they
+   share (each cell's class then is kept with its pocket's label), and each group's phi is
+   shifted by one constant on its labelled cells until its smeared air is its pockets' air
+   then (after that search's conversions), less what vented, plus what was pinched off from
+   the open air: the level set's advection and reinitialisation take some percent a step
+   of pockets a few cells across (about 5% of the test's fresh 3.2-cell pocket), which
+   without the hold was the whole of the air budget's drift (docs/conversion.md);
 2. sorts the bubbles the bubble stage removed this step because their centre was in air (hand-
    over "burst_bubbles", put by `Bubbles._burst`): in a pocket they are ABSORBED (their air is
    written into that pocket with eq. 14), elsewhere they BURST at the surface;
@@ -72,7 +80,7 @@ are running sums over the run, kept across restarts):
   levelset_air_change          the change of the level set's whole air (smeared measure) by
                                this step's writes
   air_error         levelset_air_change - (to_levelset_air + absorbed air that went into a
-                    pocket that stays - to_bubbles_air): what this step's conversions created
+                    pocket that stays - to_bubbles_air + held_air): what this step's writes created
                     (+) or lost (-) in the level set
   vented_air        air of pockets that joined the open air since the last search: the air
                     now in open-air cells that were pocket cells then (the field
@@ -85,11 +93,13 @@ are running sums over the run, kept across restarts):
   band_air          air the pockets turned into bubbles this step took from the water cells
                     of the smeared band beyond their labels (part of to_bubbles_air that no
                     pocket held: it enters the entrained air here)
-  levelset_air      the rest of the pockets' air change since the last search: what the level
-                    set's advection, reinitialisation and markers gained (+) or lost (-)
+  levelset_air      the rest of the pockets' air change since the last search, after this
+                    search's hold: what the level set's advection, reinitialisation and
+                    markers gained (+) or lost (-) that the hold did not put back
+  held_air          the air the hold added (+) or took (-) this step
   burst_air_total, absorbed_air_total, to_levelset_air_total, to_bubbles_air_total,
-  air_error_total, vented_air_total, formed_air_total, band_air_total, levelset_air_total
-                    the running sums of those
+  air_error_total, vented_air_total, formed_air_total, band_air_total, levelset_air_total,
+  held_air_total    the running sums of those
   to_levelset_total, to_bubbles_total, absorbed_total, burst_total  running counts
   entrained_air     pocket_air + bubble_air + burst_air_total + vented_air_total: the entrained
                     air there is plus what has left through the surface (absorbed air is
@@ -131,16 +141,21 @@ BURST = "burst_bubbles"  # the hand-over the bubble stage puts its burst bubbles
 TOTALS = ("created_air_total", "burst_air_total", "absorbed_air_total", "to_levelset_air_total",
           "to_bubbles_air_total", "air_error_total", "to_levelset_total", "to_bubbles_total",
           "absorbed_total", "burst_total", "formed_air_total", "vented_air_total",
-          "levelset_air_total", "band_air_total")
+          "levelset_air_total", "band_air_total", "held_air_total")
 STEP = ("searched", "burst", "burst_air", "absorbed", "absorbed_air", "to_levelset",
         "to_levelset_air", "refused", "to_bubbles", "to_bubbles_air", "levelset_air_change",
-        "air_error", "formed_air", "vented_air", "band_air", "levelset_air", "momentum")
+        "air_error", "formed_air", "vented_air", "band_air", "levelset_air", "held_air",
+        "momentum")
 KEYS = ("searched", "pockets", "pocket_air", "bubble_air", "created_air_total", "burst",
         "burst_air", "absorbed", "absorbed_air", "to_levelset", "to_levelset_air", "refused",
         "to_bubbles", "to_bubbles_air", "levelset_air_change", "air_error", "formed_air",
-        "vented_air", "band_air", "levelset_air", *TOTALS[1:], "entrained_air", "momentum")
+        "vented_air", "band_air", "levelset_air", "held_air", *TOTALS[1:], "entrained_air",
+        "momentum")
 # what a leaf cell was at the last search (the field "pocket_class", checkpointed)
+# (a pocket cell holds POCKET_CELL + its pocket's label then: the hold matches pockets by it)
 WATER_CELL, OPEN_CELL, POCKET_CELL = 0.0, 1.0, 2.0
+HOLD_SHIFT = 0.5  # the hold shifts a pocket's phi by at most this many leaf cells
+HOLD_TOL = 1e-9  # ... until its air is its air at the last search to this fraction
 
 
 def _mpi():
@@ -156,6 +171,7 @@ class Conversion(Stage):
         c = config["conversion"]
         self.every = c["every"]
         self.to_levelset, self.to_bubbles = c["to_levelset"], c["to_bubbles"]
+        self.hold = c["hold"]
         self.support = config["bubbles"]["support"]
         self.rho_w, self.rho_a = config["fluid"]["rho_water"], config["fluid"]["rho_air"]
         self.rule = config["pressure"]["density"]
@@ -201,12 +217,14 @@ class Conversion(Stage):
             for key in TOTALS:
                 state.meta[f"conversion_{key}"] = 0.0
             pockets = self._pockets()
-            self.previous.owned[...] = _classes(pockets.labels)
+            self.previous.owned[...] = _cells(pockets.labels)
+            state.meta["conversion_held"] = _held(pockets.table)
             state.meta["conversion_pockets"] = float(len(pockets.table))
             state.meta["conversion_pocket_air"] = float(pockets.table["volume"].sum())
             state.meta["conversion_bubble_air"] = self._bubble_air()
         for key in TOTALS:  # a checkpoint of a version without some of the sums
             state.meta.setdefault(f"conversion_{key}", 0.0)
+        state.meta.setdefault("conversion_held", np.zeros((0, 2)))  # (nothing to hold then)
         self._figures = self._measure(state, {}, state.meta["conversion_bubble_air"])
 
     # -- one step --------------------------------------------------------------------------
@@ -227,7 +245,8 @@ class Conversion(Stage):
         bubble_air_after = self._bubble_air()
         meta["conversion_bubble_air"] = bubble_air_after
         for key in ("burst_air", "absorbed_air", "to_levelset_air", "to_bubbles_air",
-                    "air_error", "formed_air", "vented_air", "band_air", "levelset_air"):
+                    "air_error", "formed_air", "vented_air", "band_air", "levelset_air",
+                    "held_air"):
             meta[f"conversion_{key}_total"] += step[key]
         for key in ("to_levelset", "to_bubbles", "absorbed", "burst"):
             meta[f"conversion_{key}_total"] += step[key]
@@ -240,9 +259,15 @@ class Conversion(Stage):
         lay = self.leaf.cells
         pockets = self._pockets()
         table, labels = pockets.table, pockets.labels
-        out = {"searched": 1.0}
+        out = {"searched": 1.0, "held_air": 0.0}
         classes = _classes(labels)
         out.update(self._pocket_budget(state.meta, phi.owned, labels, classes, table))
+        owned = lay.owned
+        work = _Work(phi, owned)  # the ghosted block copied on the first write
+        held_cells = np.empty(0, np.int64)
+        if self.hold:  # 1b. each pocket back to the air it held at the last search
+            table, out["held_air"], held_cells = self._hold(state.meta, work, labels, table)
+            out["levelset_air"] += out["held_air"]
         state.meta["conversion_pockets"] = float(len(table))
         state.meta["conversion_pocket_air"] = float(table["volume"].sum())
         # 2. burst bubbles in a pocket are absorbed, the others burst
@@ -257,8 +282,6 @@ class Conversion(Stage):
         a_air = bubble_air(absorbed["radius"], dim)
         out["absorbed_air"] = float(a_air.sum())
         p_in = self.rho_a * (a_air[:, None] * absorbed["velocity"]).sum(axis=0)
-        owned = lay.owned
-        work = _Work(phi, owned)  # the ghosted block copied on the first write
         # 3. level set -> SPH: small pockets (with what was absorbed into them)
         small = table[table["diameter"] < self.to_bubbles * h]
         new_pos, new_rad, pocket_air, turned = self._pockets_to_bubbles(work, labels, small,
@@ -295,19 +318,34 @@ class Conversion(Stage):
         if len(written):
             now = work.owned_values(written)
             classes.reshape(-1)[written[now > -HALF_WIDTH * h]] = POCKET_CELL
-        self.previous.owned[...] = classes
         # 5., 6. write, reseed, momentum; then the bubbles made from pockets
         new_vel = self._add_bubbles(new_pos, new_rad)
         p_out = self.rho_a * (bubble_air(new_rad, dim)[:, None] * new_vel).sum(axis=0)
-        candidates = np.union1d(turned, written)
+        candidates = np.union1d(np.union1d(turned, written), held_cells)
         out["levelset_air_change"] = self._write(state, work, candidates, lay, p_in - p_out)
+        if not self.hold:
+            self.previous.owned[...] = classes
+        elif comm.allreduce(len(written)):  # the written air's pockets, as the next search sees them
+            after = self._pockets()
+            cells = _cells(after.labels)
+            # a pocket cell of the write that joined the open air (an absorption next to it)
+            # stays a pocket cell without a target: the next search counts it as vented
+            lost = (classes >= POCKET_CELL) & (after.labels == OPEN)
+            cells[lost] = POCKET_CELL + float(np.prod(self.leaf.n, dtype=np.int64))
+            self.previous.owned[...] = cells
+            state.meta["conversion_held"] = _held(after.table)
+        else:  # the pockets that stay (after the hold) are the search's
+            cells = _cells(labels)
+            cells.reshape(-1)[turned] = WATER_CELL
+            self.previous.owned[...] = cells
+            state.meta["conversion_held"] = _held(table[table["diameter"] >= self.to_bubbles * h])
         out["momentum"] = float(np.linalg.norm((p_in - p_out)[:dim]))
         # the pockets after the writes (until the next search): those that stayed, with the air
         # written into them, and the clusters as pockets of their own
         state.meta["conversion_pockets"] += out["to_levelset"] - out["to_bubbles"]
         state.meta["conversion_pocket_air"] += out["to_levelset_air"] + into_levelset - held
         out["air_error"] = out["levelset_air_change"] - (
-            out["to_levelset_air"] + into_levelset - out["to_bubbles_air"])
+            out["to_levelset_air"] + into_levelset - out["to_bubbles_air"] + out["held_air"])
         return out
 
     def _pockets_to_bubbles(self, work, labels, small, absorbed, a_air):
@@ -335,7 +373,7 @@ class Conversion(Stage):
             xyz[:, d] = self.leaf.origin[d] + (idx + lay.stagger[d]) * h
         extra = np.array([float(a_air[absorbed["label"] == label].sum())
                           for label in small["label"]])
-        values = phi[kji]
+        values = work.owned_values(cells)  # (after the hold)
         pos, which, gone = pockets_to_bubbles(values, owner, gid, xyz, small["volume"] + extra,
                                               h, dim, self.r_max_cells * h, self.grid.comm)
         per = np.bincount(which, minlength=len(small))
@@ -358,15 +396,116 @@ class Conversion(Stage):
         def air(cells):  # the smeared air of those cells (only theirs is computed)
             return self._sum(float((1.0 - heaviside_water(phi[cells], self.h)).sum()))
 
-        vented = air((prev == POCKET_CELL) & (classes == OPEN_CELL)) * self.h**self.dim
-        mine = np.unique(labels[(prev == OPEN_CELL) & (labels >= 0)])
-        comm = self.grid.comm
-        pinched = np.unique(np.concatenate(comm.allgather(mine))) if comm.size > 1 else mine
-        new = np.isin(labels, pinched) & (prev != POCKET_CELL)
+        vented = air((prev >= POCKET_CELL) & (classes == OPEN_CELL)) * self.h**self.dim
+        pinched = self._formed_labels(labels)
+        new = np.isin(labels, pinched) & (prev < POCKET_CELL)
         formed = air(new) * self.h**self.dim
         change = float(table["volume"].sum()) - meta["conversion_pocket_air"]
         return {"vented_air": vented, "formed_air": formed,
                 "levelset_air": change + vented - formed}
+
+    def _sum_by(self, values, keys, which):
+        """Collective: the sums of `values` (owned cells) by `keys` for each of `which`
+        (sorted; the same on every rank), reduced over ranks."""
+        at = np.searchsorted(which, keys)
+        mine = at < len(which)
+        mine[mine] = which[at[mine]] == keys[mine]
+        out = np.bincount(at[mine], values[mine], len(which))
+        if self.grid.comm.size > 1:
+            self.grid.comm.Allreduce(_mpi().IN_PLACE, out)
+        return out
+
+    def _formed_labels(self, labels):
+        """Collective: the pockets (labels, all ranks) holding a cell that was open air at the
+        last search: pinched off from the atmosphere since."""
+        mine = np.unique(labels[(self.previous.owned == OPEN_CELL) & (labels >= 0)])
+        comm = self.grid.comm
+        return np.unique(np.concatenate(comm.allgather(mine))) if comm.size > 1 else mine
+
+    def _hold(self, meta, work, labels, table):
+        """Collective: step 1b (conversion.hold). The pockets of the last search (each cell's
+        class then is POCKET_CELL + its label) and of now are joined into groups through the
+        cells they share (a pocket that moved on, merged or split stays in one group). Each
+        group gets its pockets' phi shifted by one constant on their labelled cells (|shift| <=
+        HOLD_SHIFT h, bisected on all groups at once, one allreduce an iteration) until their
+        smeared air is what its pockets of then held after that search's conversions (meta
+        "conversion_held"), less what the budget counts as vented (the air now in open-air
+        cells that were their cells), plus what it counts as formed (the air of a pocket
+        pinched off from the open air outside the pocket cells of then): the level set's
+        advection and reinitialisation change small pockets by some percent a step, and the
+        air must be the flow's. A pocket of then that is water or open air now has nothing to
+        hold it. Returns (the table with the held pockets' volume and diameter, the air the
+        hold added, the flat indices of the owned cells it changed)."""
+        h, dim, comm = self.h, self.dim, self.grid.comm
+        MPI = _mpi()
+        prev = self.previous.owned
+        then = prev >= POCKET_CELL
+        pairs = np.unique(np.stack([(prev[then] - POCKET_CELL).astype(np.int64), labels[then]],
+                                   axis=1), axis=0).reshape(-1, 2)
+        if comm.size > 1:
+            pairs = np.unique(np.concatenate(comm.allgather(pairs)), axis=0).reshape(-1, 2)
+        held = meta["conversion_held"].reshape(-1, 2)
+        into = pairs[:, 1] >= 0
+        comp, olds, nows = _components(pairs[into])
+        # a group that holds a pocket of then without a target (a restart of an older
+        # version) keeps what the level set made
+        bad_comp = comp["old"][~np.isin(olds, held[:, 0])]
+        ok_now = ~np.isin(comp["now"], bad_comp)
+        if not ok_now.any():
+            return table, 0.0, np.empty(0, np.int64)
+        groups, group_of_now = np.unique(comp["now"][ok_now], return_inverse=True)
+        chosen = nows[ok_now]  # sorted
+        ok_old = np.isin(comp["old"], groups)
+        old_group = np.searchsorted(groups, comp["old"][ok_old])
+        target = np.bincount(old_group, held[np.searchsorted(held[:, 0], olds[ok_old]), 1],
+                             len(groups))
+        # what the budget counts apart: the air now in open-air cells that were a group's
+        # pocket cells (vented), and the air of its pockets pinched off from the open air
+        # outside the pocket cells of then (formed): the target is what stays in the water
+        vent = then & (labels == OPEN)
+        vented = self._sum_by(_air_fraction(work, vent, h),
+                              (prev[vent] - POCKET_CELL).astype(np.int64), olds[ok_old])
+        target -= np.bincount(old_group, vented, len(groups)) * h**dim
+        formed = self._formed_labels(labels)
+        swept = (prev < POCKET_CELL) & np.isin(labels, formed)
+        target += np.bincount(group_of_now, self._sum_by(_air_fraction(work, swept, h),
+                                                         labels[swept], chosen),
+                              len(groups)) * h**dim
+        flat = labels.reshape(-1)
+        cells = np.flatnonzero(np.isin(flat, chosen))
+        owner = group_of_now[np.searchsorted(chosen, flat[cells])]
+        values = work.owned_values(cells)
+
+        def air(shift):
+            a = np.bincount(owner, 1.0 - heaviside_water(values + shift[owner], h), len(groups))
+            out = np.empty_like(a)
+            comm.Allreduce(a, out, op=MPI.SUM)
+            return out * h**dim
+
+        lo, hi = np.full(len(groups), -HOLD_SHIFT * h), np.full(len(groups), HOLD_SHIFT * h)
+        shift = np.zeros(len(groups))
+        first = a = air(shift)
+        target = np.where(target > 0.0, target, first)  # (all vented: nothing to hold)
+        for _ in range(60):  # the same iterations on every rank (a is reduced)
+            if np.all(np.abs(a - target) <= HOLD_TOL * target):
+                break
+            low = a < target
+            lo[low], hi[~low] = shift[low], shift[~low]
+            shift = 0.5 * (lo + hi)
+            a = air(shift)
+        moved = shift[owner] != 0.0
+        if moved.any():  # (a step that holds nothing copies nothing)
+            work.set_owned(cells[moved], values[moved] + shift[owner][moved])
+        # each held pocket's own air after the shift (a group's pockets share one shift)
+        mine = np.bincount(np.searchsorted(chosen, flat[cells]),
+                           1.0 - heaviside_water(values + shift[owner], h), len(chosen))
+        each = np.empty_like(mine)
+        comm.Allreduce(mine, each, op=MPI.SUM)
+        rows = np.searchsorted(table["label"], chosen)
+        table = table.copy()
+        table["volume"][rows] = each * h**dim
+        table["diameter"][rows] = equivalent_diameter(table["volume"][rows], dim)
+        return table, float((a - first).sum()), cells[moved]
 
     def _clusters_to_phi(self, work, owned, lay, pocket_labels):
         """Collective: write the clusters above to_levelset into `work` (`transfer.
@@ -602,6 +741,41 @@ def _near_open(labels, shape, owned):
     out = np.zeros(shape, dtype=bool)
     out[owned] = labels == OPEN
     return out
+
+
+def _air_fraction(work, mask, h):
+    """The smeared air fraction of the owned cells of `mask` in `work` (C order)."""
+    return 1.0 - heaviside_water(work.owned_values(np.flatnonzero(mask)), h)
+
+
+def _components(pairs):
+    """The groups of pockets then and now (rows (label then, label now) of the cells they
+    share, the same on every rank) joined through shared cells: ({"old": group of each
+    pocket then, "now": of each pocket now}, the labels then, the labels now), groups
+    numbered by their smallest pocket of then."""
+    olds, io = np.unique(pairs[:, 0], return_inverse=True)
+    nows, jn = np.unique(pairs[:, 1], return_inverse=True)
+    c_old = np.arange(len(olds))
+    while True:  # min-label propagation over the bipartite graph (a few rounds: pockets)
+        c_now = np.full(len(nows), len(olds))
+        np.minimum.at(c_now, jn, c_old[io])
+        c = c_old.copy()
+        np.minimum.at(c, io, c_now[jn])
+        if np.array_equal(c, c_old):
+            return {"old": c_old, "now": c_now}, olds, nows
+        c_old = c
+
+
+def _cells(labels):
+    """pocket_class from the pockets' labels: WATER_CELL, OPEN_CELL, or POCKET_CELL + the
+    pocket's label (exact in a float64 up to 2^53 cells)."""
+    return np.where(labels >= 0, POCKET_CELL + labels, np.where(labels == OPEN, OPEN_CELL,
+                                                                 WATER_CELL))
+
+
+def _held(table):
+    """meta "conversion_held": (label, air) of each pocket, what the hold keeps it at."""
+    return np.stack([table["label"].astype(float), table["volume"]], axis=1)
 
 
 def _classes(labels):
