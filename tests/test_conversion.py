@@ -302,3 +302,24 @@ if __name__ == "__main__":
     import sys
 
     script(sys.argv[1])
+
+
+@pytest.mark.parametrize("dim, count, spread", [(3, 40, 2.5), (3, 40, 3.0), (3, 60, 5.0),
+                                                (2, 40, 3.0), (2, 30, 5.0)])
+def test_eq14_pieces_are_the_pockets_the_write_makes(dim, count, spread):
+    """`eq14_pieces` (the cluster alone on a box of its own, no collective) names the pockets
+    find_pockets labels after the cluster is written into the pool: the same diameters, one
+    for a dense cluster, several for the loose ones (which the stage then keeps as SPH)."""
+    from hybrid_mp.conversion.transfer import eq14_pieces
+
+    grid, phi = block(dim)
+    pos, radii = cluster(dim, np.array([0.5, 0.45, 0.4]), count=count, spread=spread)
+    new, _ = convert(grid, phi, pos, radii)
+    phi.data[...] = new
+    phi.update_ghosts()
+    written = np.sort(pockets_of(phi).table["diameter"])
+    pieces = np.sort(eq14_pieces(pos, radii, 3.0 * radii, np.zeros(3), H, dim))
+    print(np.round(pieces / H, 3))
+    assert len(pieces) == len(written) >= 1
+    np.testing.assert_allclose(pieces, written, rtol=1e-12)
+    assert (len(pieces) == 1) == (spread < 3.0 or (dim, spread) == (2, 3.0))

@@ -23,6 +23,14 @@ CLUSTER = ["inflow.face=none", "grid.resolution=16", "initial.depth=0.25", "conv
            "bubbles.source_seed=3"]
 
 
+# CLUSTER's pool with its bubbles loose: 200 bubbles of 7.5 mm (0.3 cells) in a box of 4 cells
+# (x, z 0.15-0.25, y 0.03-0.13), about 2 a cell, their supports (0.9 cells) just touching
+LOOSE = [c for c in CLUSTER if not c.startswith(("bubbles.source_lower", "bubbles.source_upper",
+                                                 "bubbles.source_rate", "bubbles.source_radius"))]
+LOOSE += ["bubbles.source_lower=[0.15, 0.03, 0.15]", "bubbles.source_upper=[0.25, 0.13, 0.25]",
+          "bubbles.source_rate=5e7", "bubbles.source_radius=[0.0075, 0.0075]"]
+
+
 def one_step(changes, out):
     """Collective: build pour with `changes`, take one step by hand around the conversion stage;
     return {before, after: the global bubble sets and smeared air; grid momentum change, ...}."""
@@ -259,6 +267,25 @@ def test_a_cluster_at_the_surface_stays_sph(tmp_path):
     print(len(rec["before"]["id"]), len(rec["after"]["id"]), fig["refused"], fig["to_levelset"])
     assert len(rec["before"]["id"]) > 30 and len(rec["after"]["id"]) == len(rec["before"]["id"])
     assert fig["refused"] == 1 and fig["to_levelset"] == 0
+    assert rec["air_after"] == rec["air_before"]
+
+
+def test_a_cluster_that_would_split_below_to_bubbles_stays_sph(tmp_path):
+    """A loose cluster (LOOSE: 200 bubbles of 0.3 cells in 4 cells, one cluster above
+    to_levelset) whose eq. 14 iso-surface comes apart into pockets below to_bubbles: the
+    stage refuses it (before this rule it was written and the next search turned those
+    pieces back into bubbles, the plume's flip-flop); the same bubbles packed as CLUSTER is
+    written as one pocket (test_cluster_converts_once_...)."""
+    from hybrid_mp.conversion.transfer import eq14_pieces
+
+    rec, _ = one_step(LOOSE, tmp_path)
+    b, fig = rec["before"], rec["figures"]
+    h = 0.4 / 16
+    d = eq14_pieces(b["positions"], b["radius"], 3.0 * b["radius"], np.zeros(3), h, 3) / h
+    print(len(b["id"]), np.round(np.sort(d), 2), fig["refused"], fig["to_levelset"])
+    assert len(d) > 1 and d.min() < 2.0  # what the write would have made
+    assert fig["refused"] == 1 and fig["to_levelset"] == 0 and fig["to_bubbles"] == 0
+    assert len(rec["after"]["id"]) == len(b["id"])
     assert rec["air_after"] == rec["air_before"]
 
 

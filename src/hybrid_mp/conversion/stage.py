@@ -28,7 +28,11 @@ Runs after the bubble stage, before the flow (conversion.enabled; needs bubbles.
    there eq. 14 turns the thin water between the cluster and the atmosphere into air and the
    new air joins the open air, which at the jet's foot of the 32^3 pour made 13 m/s air jets
    and broke the surface into spray (docs/conversion.md); or when eq. 14 cannot add its air
-   within 1% (its supports reach into air that is already there);
+   within 1% (its supports reach into air that is already there), or when its eq. 14
+   pockets, made on its own in water (`transfer.eq14_pieces`, local), would include one
+   below to_bubbles: a loose cluster's iso-surface splits, and the next search turned those
+   pieces straight back into bubbles (the flip-flop of the 40,000-bubble plume, every other
+   step, docs/performance.md), against the hysteresis to_bubbles < to_levelset is for;
 5. writes the changed owned leaf cells through `Interface.set_phi` (ghosts, mask, clamp,
    restriction) and reseeds the markers in the changed cells and one cell around them
    (`Interface.reseed`, particle level set only);
@@ -67,7 +71,8 @@ are running sums over the run, kept across restarts):
   to_levelset, to_levelset_air clusters written into the level set this step, their air
   refused           clusters above to_levelset left as bubbles: their supports reach the
                     open air, or eq. 14 could not add their air within 1% (bubbles reaching
-                    into air already, packed denser than their own air)
+                    into air already, packed denser than their own air), or eq. 14 would
+                    split them into a pocket below to_bubbles
   to_bubbles, to_bubbles_air   pockets turned into bubbles this step, their air
   levelset_air_change          the change of the level set's whole air (smeared measure) by
                                this step's writes
@@ -108,6 +113,7 @@ import numpy as np
 from hybrid_mp.conversion.transfer import (
     bubble_air,
     bubble_radius,
+    eq14_pieces,
     pockets_to_bubbles,
     write_clusters,
 )
@@ -371,9 +377,10 @@ class Conversion(Stage):
     def _clusters_to_phi(self, work, owned, lay, pocket_labels):
         """Collective: write the clusters above to_levelset into `work` (`transfer.
         write_clusters`, all in one call), remove their bubbles; (their air, their momentum
-        (3,), how many clusters, how many refused: clusters whose supports reach the open air
-        or its smeared band (`pocket_labels` OPEN), or whose air eq. 14 could not add within
-        KEEP, left as bubbles; the flat indices of the owned cells written)."""
+        (3,), how many clusters, how many refused: clusters that would split into a pocket
+        below to_bubbles (`_whole`), whose supports reach the open air or its smeared band
+        (`pocket_labels` OPEN), or whose air eq. 14 could not add within KEEP, left as
+        bubbles; the flat indices of the owned cells written)."""
         dim, h, comm, bs = self.dim, self.h, self.grid.comm, self.bubbles
         MPI = _mpi()
         r = bs["radius"]
@@ -390,9 +397,10 @@ class Conversion(Stage):
         m_air = bubble_air(members["radius"], dim)
         labels, inverse = np.unique(members["label"], return_inverse=True)
         c_air = np.bincount(inverse, m_air, len(labels))
-        chosen = labels[equivalent_diameter(c_air, dim) >= d_min]
+        big = labels[equivalent_diameter(c_air, dim) >= d_min]
+        chosen = self._whole(big, members)
         if not len(chosen):
-            return 0.0, np.zeros(3), 0, 0, np.empty(0, np.int64)
+            return 0.0, np.zeros(3), 0, len(big), np.empty(0, np.int64)
         near_open = _near_open(pocket_labels, work.block().shape, owned)
         takes = [members["label"] == label for label in chosen]
         groups = [(members["position"][t], members["radius"][t], self.support * members["radius"][t])
@@ -408,7 +416,23 @@ class Conversion(Stage):
         done = chosen[ok]
         if len(done):
             bs.remove(np.isin(cl.labels, done))
-        return total, p, len(done), len(chosen) - len(done), cells
+        return total, p, len(done), len(big) - len(done), cells
+
+    def _whole(self, labels, members):
+        """The clusters of `labels` whose eq. 14 pockets would all reach to_bubbles
+        (`transfer.eq14_pieces`, the cluster alone in water; local, the same on every rank):
+        a cluster that would split into a pocket below it stays SPH (refused), else the next
+        search turned that pocket straight back into bubbles and the cluster was written
+        again, every other step, each time the whole write's cost."""
+        origin = np.zeros(3)
+        origin[: self.dim] = self.leaf.origin[: self.dim]
+        keep = []
+        for label in labels:
+            m = members[members["label"] == label]
+            d = eq14_pieces(m["position"], m["radius"], self.support * m["radius"], origin,
+                            self.h, self.dim)
+            keep.append(not len(d) or d.min() >= self.to_bubbles * self.h)
+        return labels[np.array(keep, dtype=bool)]
 
     def _add_bubbles(self, positions, radii):
         """Collective: the bubbles made from pockets (the same list on every rank) added on the

@@ -43,6 +43,7 @@ import numpy as np
 
 from hybrid_mp.core.profiling import log_event
 from hybrid_mp.interface.phase import HALF_WIDTH, heaviside_water
+from hybrid_mp.interface.pockets import equivalent_diameter
 from hybrid_mp.kernels import conversion as K
 
 
@@ -173,6 +174,46 @@ def _write_clusters(phi, owned, origin, h, dim, clusters, comm, rtol, iterations
             changed.append(trial.write(ok & live, own_shape))
         c_all[batch], got_all[batch], written[batch] = c, got, ok
     return c_all, got_all, written, np.concatenate(changed)
+
+
+def eq14_pieces(positions, radii, support, origin, h, dim, rtol=1e-4):
+    """The equivalent diameters (of the sphere, in 2D the disc) of the pockets eq. 14 makes
+    of one cluster on its own in water: `write_clusters` on a box of the leaf lattice (cell
+    centres at origin + (i + 1/2) h) around the supports that holds only water, then the
+    air cells joined across faces and grown two layers into the smeared band, as
+    `pockets.find_pockets` labels them (`kernels.conversion.air_pieces`), each piece's
+    smeared air. Local: every rank holds every bubble of a cluster, so every rank gets the
+    same answer with no collective. Empty when eq. 14 adds no air.
+
+    A loose cluster's iso-surface splits: in the 40,000-bubble plume a cluster of 3.18 leaf
+    cells came out as pockets of 1.97, 1.72, 2.30 and 1.95 cells, and the three below
+    conversion.to_bubbles went back to bubbles the next step (the stage asks this first)."""
+    pos = np.ascontiguousarray(positions, dtype=float).reshape(-1, 3)
+    support = np.asarray(support, dtype=float)
+    if not len(pos):
+        return np.empty(0)
+    cap = float(support.max()) + 2.0 * h  # eq. 14's clip: no air below it
+    lo = np.zeros(3, np.int64)
+    shape = [1, 1, 1]  # (x, y, z) cells
+    for d in range(dim):  # the supports plus the gradient's cell and the band's two layers
+        lo[d] = int(np.floor(((pos[:, d] - support).min() - origin[d]) / h)) - 4
+        shape[d] = int(np.ceil(((pos[:, d] + support).max() - origin[d]) / h)) + 4 - lo[d]
+    water = np.full(shape[::-1], -cap)
+    org = [origin[d] + (lo[d] + 0.5) * h if d < dim else 0.0 for d in range(3)]
+    if dim == 2:
+        pos = pos.copy()
+        pos[:, 2] = 0.0
+    owned = tuple(slice(0, n) for n in water.shape)
+    _, added, _, _ = _write_clusters(water, owned, org, h, dim, [(pos, radii, support)], None,
+                                     rtol, 100, None, None)  # (not the stage's write event)
+    if not added[0] > 0:
+        return np.empty(0)
+    label = np.empty(water.size, np.int64)
+    K.air_pieces(water, HALF_WIDTH * h, np.empty(water.size, np.int64), label)
+    inside = label >= 0
+    _, piece = np.unique(label[inside], return_inverse=True)
+    air = np.bincount(piece, 1.0 - heaviside_water(water.reshape(-1)[inside], h)) * h**dim
+    return equivalent_diameter(air, dim)
 
 
 class _Splat:
