@@ -17,6 +17,33 @@ def test_counter_random_numbers_are_deterministic_and_uniform():
     assert uniform(1, 7, 0, 0) != uniform(1, 8, 0, 0) != uniform(1, 7, 0, 1)
 
 
+def test_air_markers_in_the_inflow_entrance_are_those_of_the_whole_test(tmp_path):
+    """`_drop_air_in_inflow` tests the entrance on the markers beside the face only
+    (`InflowColumn.beside_face`): the markers it drops are those the test on every marker
+    drops (the pour's markers, and points scattered around its patch)."""
+    from hybrid_mp import api
+
+    config = api.scene("pour", {"grid.resolution": 16})
+    with api.Run(config, tmp_path) as r:
+        ls = next(s for s in r.sim.stages if s.name == "levelset")
+        g, m = r.state.grid, ls.markers
+        rng = np.random.default_rng(2)
+        lo, hi = np.array(g.origin), np.array(g.origin) + np.array(g.n) * g.h
+        extra = rng.uniform(lo, hi, (20000, 3))
+        near = extra[:10000]  # around the patch (y_upper, centre x = z = 0.2, radius 0.04)
+        near[:, 0], near[:, 2] = rng.uniform(0.12, 0.28, (2, 10000))
+        near[:, 1] = hi[1] - rng.uniform(0.01, 3.0, 10000) * g.h
+        m.add(extra, keys=np.arange(len(extra)), key_space=len(extra),
+              sign=np.where(rng.random(len(extra)) < 0.5, 1, -1).astype(np.int8),
+              radius=np.full(len(extra), 0.1 * g.h))
+        pos = m.positions.copy()
+        whole = ls.inflow.entrance(g, (pos[:, 0], pos[:, 1], pos[:, 2])) & (m["sign"] > 0)
+        count = m.count
+        ls._drop_air_in_inflow(g)
+        assert whole.sum() > 100 and m.count == count - whole.sum()
+        np.testing.assert_array_equal(m.positions, pos[~whole])
+
+
 def test_escaped_marker_correction_and_merge():
     from hybrid_mp.kernels.pls import DISTANCE, classify, correct, merge
 

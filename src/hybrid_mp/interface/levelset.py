@@ -115,12 +115,22 @@ class InflowColumn:
     def _axial(self, g, X):
         """(distance beyond the face, > 0 outside the domain; distance from the patch's axis)
         of points X = (X, Y, Z)."""
+        d = "xyz".index(self.inflow["face"][0])
+        r = np.sqrt(sum((X[e] - self.inflow["center"][e]) ** 2 for e in range(g.dim) if e != d))
+        return self._beyond(g, X[d]), r
+
+    def _beyond(self, g, x):
+        """The distance beyond the face (> 0 outside the domain) of coordinates x along its
+        axis."""
         face = self.inflow["face"]
         d, upper = "xyz".index(face[0]), face.endswith("upper")
         wall = g.origin[d] + (g.n[d] * g.h if upper else 0.0)
-        s = (X[d] - wall) * (1.0 if upper else -1.0)
-        r = np.sqrt(sum((X[e] - self.inflow["center"][e]) ** 2 for e in range(g.dim) if e != d))
-        return s, r
+        return (x - wall) * (1.0 if upper else -1.0)
+
+    def beside_face(self, g, pos):
+        """Whether points pos (n, 3) are within 2 h of the patch's face or beyond it (the
+        `entrance` test along the face's axis alone)."""
+        return self._beyond(g, pos[:, "xyz".index(self.inflow["face"][0])]) >= -2.0 * g.h
 
     def entrance(self, g, X):
         """Whether points X = (X, Y, Z) are within the patch's radius and 2 h of its face."""

@@ -289,9 +289,13 @@ class ParticleLevelSet(LevelSet):
         """Air markers in the patch's entrance (its radius, 2 h from the face) are dropped:
         the water coming in there holds no air."""
         m = self.markers
-        if m.count:
+        if m.count:  # the test on the markers within 2 h of the face only (one column read)
             pos = m.positions
-            m.remove(self.inflow.entrance(g, (pos[:, 0], pos[:, 1], pos[:, 2])) & (m["sign"] > 0))
+            near = np.flatnonzero(self.inflow.beside_face(g, pos))
+            drop = np.zeros(m.count, dtype=bool)
+            p = pos[near]
+            drop[near] = self.inflow.entrance(g, (p[:, 0], p[:, 1], p[:, 2]))
+            m.remove(drop & (m["sign"] > 0))
 
     def _reseed(self, state, step):
         """Delete markers outside the band or beyond the per-cell count; fill band cells."""
