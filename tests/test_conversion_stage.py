@@ -289,6 +289,37 @@ def test_a_cluster_that_would_split_below_to_bubbles_stays_sph(tmp_path):
     assert rec["air_after"] == rec["air_before"]
 
 
+def test_the_budget_without_pockets_is_skipped_and_changes_nothing(tmp_path):
+    """With no pocket now and no pocket cell at the last search, `_pocket_budget` returns its
+    zeros without the passes over the block: LOOSE (refused, no pocket) for 4 steps, every
+    conversion figure of every step equal to the full budget's (forced on every search)."""
+    from hybrid_mp import api
+
+    runs = []
+    for full in (False, True):
+        config = api.scene("pour", _parsed(LOOSE))
+        with api.Run(config, tmp_path / str(full)) as r:
+            conv = next(s for s in r.sim.stages if s.name == "conversion")
+            skipped = []
+
+            def budget(*args, conv=conv, step=conv._pocket_budget, full=full):
+                if full:
+                    conv._had_pockets = True
+                skipped.append(not len(args[-1]) and not conv._had_pockets)
+                return step(*args)
+
+            conv._pocket_budget = budget
+            figures = []
+            for _ in range(4):
+                r.advance(1)
+                figures.append(conv.figures())
+        runs.append((figures, skipped))
+    (a, skipped), (b, none) = runs
+    print(skipped, none, a[-1]["levelset_air"], a[-1]["refused"])
+    assert skipped == [False, True, True, True] and not any(none)
+    assert a == b
+
+
 def test_a_pinched_off_pocket_is_formed_air_with_the_cells_it_swept():
     """The budget's FORMED term: a pocket that holds a cell of the open air of the last search
     pinched off from it; all its air outside the pocket cells of then is formed air, also that

@@ -193,6 +193,7 @@ class Conversion(Stage):
         band, order, self.keep_interface = self.reinit_args
         self.reinit = Reinitializer(self.leaf, band=band, order=order)
         self._scratch = None
+        self._had_pockets = True  # (unknown: a restored pocket_class may hold pocket cells)
         state.fields["pocket_class"] = self.previous
         state.rebuildable.add("pocket_class")  # restored() labels it again if a checkpoint lacks it
         if not restart:
@@ -302,6 +303,8 @@ class Conversion(Stage):
             now = work.owned_values(written)
             classes.reshape(-1)[written[now > -HALF_WIDTH * h]] = POCKET_CELL
         self.previous.owned[...] = classes
+        # whether `previous` may hold a pocket cell (global: the table, the clusters written)
+        self._had_pockets = bool(len(table)) or out["to_levelset"] > 0
         # 5., 6. write, reseed, momentum; then the bubbles made from pockets
         new_vel = self._add_bubbles(new_pos, new_rad)
         p_out = self.rho_a * (bubble_air(new_rad, dim)[:, None] * new_vel).sum(axis=0)
@@ -359,6 +362,10 @@ class Conversion(Stage):
         in the meantime included (counting only the cells that were open air left those in
         the drift); LEVELSET_AIR, the rest of the change of the pockets' air (what the level
         set's advection, reinitialisation and markers did to it; + gained, - lost)."""
+        change = float(table["volume"].sum()) - meta["conversion_pocket_air"]
+        if not len(table) and not self._had_pockets:  # (the same on every rank) no pocket
+            # now, no pocket cell then: nothing vented or formed, the sums below are 0.0
+            return {"vented_air": 0.0, "formed_air": 0.0, "levelset_air": change + 0.0 - 0.0}
         prev = self.previous.owned
 
         def air(cells):  # the smeared air of those cells (only theirs is computed)
@@ -370,7 +377,6 @@ class Conversion(Stage):
         pinched = np.unique(np.concatenate(comm.allgather(mine))) if comm.size > 1 else mine
         new = np.isin(labels, pinched) & (prev != POCKET_CELL)
         formed = air(new) * self.h**self.dim
-        change = float(table["volume"].sum()) - meta["conversion_pocket_air"]
         return {"vented_air": vented, "formed_air": formed,
                 "levelset_air": change + vented - formed}
 
