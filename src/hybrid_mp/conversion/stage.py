@@ -36,7 +36,11 @@ Runs after the bubble stage, before the flow (conversion.enabled; needs bubbles.
    there eq. 14 turns the thin water between the cluster and the atmosphere into air and the
    new air joins the open air, which at the jet's foot of the 32^3 pour made 13 m/s air jets
    and broke the surface into spray (docs/conversion.md); or when eq. 14 cannot add its air
-   within 1% (its supports reach into air that is already there);
+   within 1% (its supports reach into air that is already there), or when its eq. 14
+   pockets, made on its own in water (`transfer.eq14_pieces`, local), would include one
+   below to_bubbles: a loose cluster's iso-surface splits, and the next search turned those
+   pieces straight back into bubbles (the flip-flop of the 40,000-bubble plume, every other
+   step, docs/performance.md), against the hysteresis to_bubbles < to_levelset is for;
 5. writes the changed owned leaf cells through `Interface.set_phi` (ghosts, mask, clamp,
    restriction) and reseeds the markers in the changed cells and one cell around them
    (`Interface.reseed`, particle level set only);
@@ -75,7 +79,8 @@ are running sums over the run, kept across restarts):
   to_levelset, to_levelset_air clusters written into the level set this step, their air
   refused           clusters above to_levelset left as bubbles: their supports reach the
                     open air, or eq. 14 could not add their air within 1% (bubbles reaching
-                    into air already, packed denser than their own air)
+                    into air already, packed denser than their own air), or eq. 14 would
+                    split them into a pocket below to_bubbles
   to_bubbles, to_bubbles_air   pockets turned into bubbles this step, their air
   levelset_air_change          the change of the level set's whole air (smeared measure) by
                                this step's writes
@@ -118,6 +123,7 @@ import numpy as np
 from hybrid_mp.conversion.transfer import (
     bubble_air,
     bubble_radius,
+    eq14_pieces,
     pockets_to_bubbles,
     write_clusters,
 )
@@ -203,6 +209,7 @@ class Conversion(Stage):
         band, order, self.keep_interface = self.reinit_args
         self.reinit = Reinitializer(self.leaf, band=band, order=order)
         self._scratch = None
+        self._had_pockets = True  # (unknown: a restored pocket_class may hold pocket cells)
         state.fields["pocket_class"] = self.previous
         state.rebuildable.add("pocket_class")  # restored() labels it again if a checkpoint lacks it
         if not restart:
@@ -318,6 +325,8 @@ class Conversion(Stage):
         if len(written):
             now = work.owned_values(written)
             classes.reshape(-1)[written[now > -HALF_WIDTH * h]] = POCKET_CELL
+        # whether `previous` may hold a pocket cell (global: the table, the clusters written)
+        self._had_pockets = bool(len(table)) or out["to_levelset"] > 0
         # 5., 6. write, reseed, momentum; then the bubbles made from pockets
         new_vel = self._add_bubbles(new_pos, new_rad)
         p_out = self.rho_a * (bubble_air(new_rad, dim)[:, None] * new_vel).sum(axis=0)
@@ -391,6 +400,10 @@ class Conversion(Stage):
         in the meantime included (counting only the cells that were open air left those in
         the drift); LEVELSET_AIR, the rest of the change of the pockets' air (what the level
         set's advection, reinitialisation and markers did to it; + gained, - lost)."""
+        change = float(table["volume"].sum()) - meta["conversion_pocket_air"]
+        if not len(table) and not self._had_pockets:  # (the same on every rank) no pocket
+            # now, no pocket cell then: nothing vented or formed, the sums below are 0.0
+            return {"vented_air": 0.0, "formed_air": 0.0, "levelset_air": change + 0.0 - 0.0}
         prev = self.previous.owned
 
         def air(cells):  # the smeared air of those cells (only theirs is computed)
@@ -400,7 +413,6 @@ class Conversion(Stage):
         pinched = self._formed_labels(labels)
         new = np.isin(labels, pinched) & (prev < POCKET_CELL)
         formed = air(new) * self.h**self.dim
-        change = float(table["volume"].sum()) - meta["conversion_pocket_air"]
         return {"vented_air": vented, "formed_air": formed,
                 "levelset_air": change + vented - formed}
 
@@ -510,9 +522,10 @@ class Conversion(Stage):
     def _clusters_to_phi(self, work, owned, lay, pocket_labels):
         """Collective: write the clusters above to_levelset into `work` (`transfer.
         write_clusters`, all in one call), remove their bubbles; (their air, their momentum
-        (3,), how many clusters, how many refused: clusters whose supports reach the open air
-        or its smeared band (`pocket_labels` OPEN), or whose air eq. 14 could not add within
-        KEEP, left as bubbles; the flat indices of the owned cells written)."""
+        (3,), how many clusters, how many refused: clusters that would split into a pocket
+        below to_bubbles (`_whole`), whose supports reach the open air or its smeared band
+        (`pocket_labels` OPEN), or whose air eq. 14 could not add within KEEP, left as
+        bubbles; the flat indices of the owned cells written)."""
         dim, h, comm, bs = self.dim, self.h, self.grid.comm, self.bubbles
         MPI = _mpi()
         r = bs["radius"]
@@ -529,9 +542,10 @@ class Conversion(Stage):
         m_air = bubble_air(members["radius"], dim)
         labels, inverse = np.unique(members["label"], return_inverse=True)
         c_air = np.bincount(inverse, m_air, len(labels))
-        chosen = labels[equivalent_diameter(c_air, dim) >= d_min]
+        big = labels[equivalent_diameter(c_air, dim) >= d_min]
+        chosen = self._whole(big, members)
         if not len(chosen):
-            return 0.0, np.zeros(3), 0, 0, np.empty(0, np.int64)
+            return 0.0, np.zeros(3), 0, len(big), np.empty(0, np.int64)
         near_open = _near_open(pocket_labels, work.block().shape, owned)
         takes = [members["label"] == label for label in chosen]
         groups = [(members["position"][t], members["radius"][t], self.support * members["radius"][t])
@@ -547,7 +561,23 @@ class Conversion(Stage):
         done = chosen[ok]
         if len(done):
             bs.remove(np.isin(cl.labels, done))
-        return total, p, len(done), len(chosen) - len(done), cells
+        return total, p, len(done), len(big) - len(done), cells
+
+    def _whole(self, labels, members):
+        """The clusters of `labels` whose eq. 14 pockets would all reach to_bubbles
+        (`transfer.eq14_pieces`, the cluster alone in water; local, the same on every rank):
+        a cluster that would split into a pocket below it stays SPH (refused), else the next
+        search turned that pocket straight back into bubbles and the cluster was written
+        again, every other step, each time the whole write's cost."""
+        origin = np.zeros(3)
+        origin[: self.dim] = self.leaf.origin[: self.dim]
+        keep = []
+        for label in labels:
+            m = members[members["label"] == label]
+            d = eq14_pieces(m["position"], m["radius"], self.support * m["radius"], origin,
+                            self.h, self.dim)
+            keep.append(not len(d) or d.min() >= self.to_bubbles * self.h)
+        return labels[np.array(keep, dtype=bool)]
 
     def _add_bubbles(self, positions, radii):
         """Collective: the bubbles made from pockets (the same list on every rank) added on the
