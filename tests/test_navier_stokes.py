@@ -182,7 +182,7 @@ def test_inflow_column_holds_the_water_beyond_the_patch_and_makes_none_inside(tm
     inside, phi is only lowered, and no cell changes phase."""
     from hybrid_mp.app import driver
 
-    sim = driver.simulation("pour", tmp_path, sets=["grid.resolution=16", "bubbles.enabled=false"])
+    sim = driver.simulation("pour", tmp_path, sets=["grid.resolution=16", "bubbles.enabled=false", "conversion.enabled=false"])
     level_set, g = sim.stages[0], sim.state.grid
     phi, column = level_set.interface.phi, level_set.inflow
     inflow = sim.state.config["inflow"]
@@ -221,6 +221,7 @@ def test_inflow_takes_in_no_more_than_the_patch_lets_in(tmp_path, density):
     from hybrid_mp.app import driver
 
     sim = driver.simulation("pour", tmp_path, sets=["grid.resolution=32", "bubbles.enabled=false",
+                                                    "conversion.enabled=false",
                                                     f"pressure.density={density}"])
     level_set = sim.stages[0]
     flow = next(s for s in sim.stages if s.name == "flow")

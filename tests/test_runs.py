@@ -83,7 +83,7 @@ def test_run_output_opens_in_vtk_xdmf_reader(tmp_path):
 def test_pour_restart_equals_the_uninterrupted_run(tmp_path):
     """The inflow's ghost water (levelset.InflowColumn) is rebuilt from the restored phi."""
     args = ["pour", "--set", "grid.resolution=16", "--set", "bubbles.enabled=false",
-            "--t-end", "0.15", "--frames", "3", "--quiet"]
+            "--set", "conversion.enabled=false", "--t-end", "0.15", "--frames", "3", "--quiet"]
     full, part = restarted_run(args, tmp_path, steps=5)
     (phi_a, meta_a), (phi_b, meta_b) = final_fields(full), final_fields(part)
     assert meta_a["step"] == meta_b["step"] > 5

@@ -460,7 +460,8 @@ def _check_conversion(cfg):
                          f"conversion.to_levelset = {c['to_levelset']:g} (else air flips back "
                          "and forth)")
     if c["enabled"] and not cfg["bubbles"]["enabled"]:
-        raise UsageError("conversion.enabled = true needs bubbles.enabled = true")
+        raise UsageError("conversion.enabled = true needs bubbles.enabled = true (or set "
+                         "conversion.enabled = false)")
 
 
 def parse_assignment(text):
