@@ -188,12 +188,13 @@ OPERATOR_CASES = {
 }
 
 
-def assembled_operator_error(case, matrix="sbaij"):
+def assembled_operator_error(case, matrix="sbaij", diagonal=False):
     """max |A x - matrix-free (R - dt S) x| / max |A x| for a random x, random mu and rho,
     and max |A x - A^T x| / max |A x| (with aij: whether the operator is symmetric, what
     sbaij's storage assumes);
     the matrix is assembled twice, first for other values (a step's values overwrite the
-    last step's in the matrix's own arrays). mu's ghosts are refreshed and dt is the same on
+    last step's in the matrix's own arrays). diagonal: instead, max |diag(A) - diag(aij's
+    A)| / max |diag| (the matrix-free operator's Jacobi diagonal). mu's ghosts are refreshed and dt is the same on
     every rank, as in a run: only then is the operator symmetric (SBAIJ stores the upper
     triangle, so a ghost that is not its cell's value would show here)."""
     size, res, periodic, boundary, prescribed = OPERATOR_CASES[case]
@@ -210,6 +211,12 @@ def assembled_operator_error(case, matrix="sbaij"):
                    for d in range(g.dim)]
         dt = same.uniform(1.0, 5.0) * explicit_limit(g.h, g.dim, 0.1)
         visc._assemble(mu, inv_rho, dt)
+    if diagonal:
+        full = Viscosity(g, boundary, prescribed, scheme="implicit", matrix="aij")
+        full._assemble(mu, inv_rho, dt)
+        a, b = visc.A.getDiagonal().getArray(), full.A.getDiagonal().getArray()
+        err = g.comm.allreduce(float(np.abs(a - b).max()), op=_max())
+        return err / g.comm.allreduce(float(np.abs(b).max()), op=_max())
     x, y = visc.A.createVecs()
     x.getArray()[...] = rng.standard_normal(x.getLocalSize())
     visc.A.mult(x, y)
@@ -229,13 +236,17 @@ def _max():
     return MPI.MAX
 
 
-@pytest.mark.parametrize("matrix", ["sbaij", "aij"])
+@pytest.mark.parametrize("matrix", ["sbaij", "aij", "none"])
 @pytest.mark.parametrize("case", sorted(OPERATOR_CASES))
 def test_assembled_matrix_is_the_matrix_free_operator(case, matrix):
     err, asym = assembled_operator_error(case, matrix)
     print(f"{case}, {matrix}: max |A x - (R - dt S) x| / max |A x| = {err:.2e}, "
           f"max |A x - A^T x| / max |A x| = {asym:.2e}")
     assert err < 1e-14 and asym < 1e-14
+    if matrix == "none":
+        err = assembled_operator_error(case, matrix, diagonal=True)
+        print(f"{case}, none: max |diag - the matrix's diag| / max |diag| = {err:.2e}")
+        assert err < 1e-14
 
 
 def test_assembled_matrix_without_reaching_petscs_arrays(monkeypatch):
@@ -258,10 +269,13 @@ OPERATOR_SCRIPT = textwrap.dedent("""
     init_petsc([])
     from test_viscosity import assembled_operator_error
     for case in ("2d", "3d"):
-        for matrix in ("sbaij", "aij"):
+        for matrix in ("sbaij", "aij", "none"):
             err, asym = assembled_operator_error(case, matrix)
             print(case, matrix, err, asym)
             assert err < 1e-14 and asym < 1e-14, (case, matrix, err, asym)
+        err = assembled_operator_error(case, "none", diagonal=True)
+        print(case, "none diagonal", err)
+        assert err < 1e-14, (case, err)
 """)
 
 

@@ -119,10 +119,12 @@ def base_schema():
                          "velocity's residual, max over the faces of |rho (u_new - u) - dt "
                          "S(u_new)| / rho, is at most this (m/s; Basilisk's viscous "
                          "TOLERANCE; 0: off, the solve then stops at rtol only)", low=0.0),
-            "matrix": Param("sbaij", "str", "storage of the implicit step's assembled "
-                            "operator: sbaij (symmetric, its upper triangle: half the memory) "
-                            "or aij (every entry; for -viscosity_pc_type choices that need "
-                            "it, e.g. hypre or gamg)", choices=VISCOSITY_MATRICES),
+            "matrix": Param("sbaij", "str", "the implicit step's operator: assembled as "
+                            "sbaij (symmetric, its upper triangle: half the memory of aij) or "
+                            "aij (every entry; for -viscosity_pc_type choices that need it, "
+                            "e.g. hypre or gamg), or none (matrix-free: the stress kernel "
+                            "applied each iteration, CG + Jacobi; no matrix held)",
+                            choices=VISCOSITY_MATRICES),
             "mu_blend": Param("arithmetic", "str", "viscosity of the cells across the "
                               "interface from the water indicator: arithmetic, harmonic, or "
                               "sharp (the phase holding at least half the cell)",

@@ -28,7 +28,11 @@
   `matrix`: "sbaij" (default) stores only the upper triangle (PETSc SBAIJ, block size 1: about
   half the memory of "aij"); its SOR is the same local symmetric sweep. "aij" stores every
   entry, for preconditioners that need it (hypre, gamg). The symmetry SBAIJ assumes holds
-  when mu's ghosts hold their cells' values and dt is every rank's, as in a run.
+  when mu's ghosts hold their cells' values and dt is every rank's, as in a run. "none"
+  holds no matrix: a PETSc shell whose product is the stress kernel on the increment's
+  ghosts, gathered through the same ghost codes (`_Product`; equal to the matrix's product
+  to round-off), preconditioned by Jacobi (the diagonal from the row kernel); PCs that need
+  the matrix's entries (sor, icc, hypre) are not available with it.
   `tol` > 0 also stops the solve, after at least one iteration, once max over the faces of
   |r| / rho <= tol (the velocity's residual in velocity units, in the max norm, as Basilisk's
   viscous multigrid measures it against TOLERANCE; `core.krylov.MaxNormTest`).
@@ -42,11 +46,13 @@ from hybrid_mp.core.aij import AIJValues
 from hybrid_mp.core.krylov import MaxNormTest
 from hybrid_mp.core.profiling import log_event
 from hybrid_mp.errors import SolverError, UsageError
-from hybrid_mp.kernels.stress import add_viscous_stress, stress_rows
+from hybrid_mp.kernels.stress import (add_viscous_stress, gather_codes, stress_product,
+                                      stress_rows)
 from hybrid_mp.stack import petsc
 
 SCHEMES = ("explicit", "implicit")
-MATRICES = ("sbaij", "aij")  # the assembled operator: symmetric (upper triangle) or full
+# the operator: assembled symmetric (upper triangle) or full, or none (matrix-free)
+MATRICES = ("sbaij", "aij", "none")
 
 
 def explicit_limit(h, dim, nu_max):
@@ -65,7 +71,7 @@ class Viscosity:
             raise UsageError(f"viscosity tol = {tol!r}; allowed: a number >= 0 (0: off)")
         self.grid, self.scheme, self.rtol, self.prefix = grid, scheme, float(rtol), prefix
         self.tol = float(tol)
-        self.upper = matrix == "sbaij"
+        self.upper, self.matrix_free = matrix == "sbaij", matrix == "none"
         self.rest = [interior_faces(grid, d) for d in range(grid.dim)]
         self.stats = {"iterations": 0}
         if scheme == "implicit":
@@ -117,10 +123,15 @@ class Viscosity:
         self.scratch = (np.zeros(16, dtype=np.int64), np.zeros(16))
         self.A = None  # made by the first _assemble (its pattern is the grid's)
         self.csr = None  # (indptr, cols, vals): only where AIJValues is not available
+        if self.matrix_free:
+            self.A = PETSc.Mat().createPython([(n, PETSc.DECIDE), (n, PETSc.DECIDE)],
+                                              context=_Product(self), comm=g.comm)
+            self.A.setUp()
         ksp = self.ksp = PETSc.KSP().create(comm=g.comm)
         ksp.setOptionsPrefix(self.prefix)
         opts = PETSc.Options()
-        for key, value in {"ksp_type": "cg", "pc_type": "sor",
+        pc = "jacobi" if self.matrix_free else "sor"
+        for key, value in {"ksp_type": "cg", "pc_type": pc,
                            "ksp_norm_type": "unpreconditioned"}.items():
             if not opts.hasName(self.prefix + key):
                 opts.setValue(self.prefix + key, value)
@@ -158,18 +169,21 @@ class Viscosity:
             out.append(np.zeros((1, 1, 1), dtype=np.int64))
         return out
 
-    def _rows(self, mu, inv_rho, dt, indptr, cols, vd, vo, split=True):
+    def _rows(self, mu, inv_rho, dt, indptr, cols, vd, vo, split=True, dg=None):
         """One sweep of `stress_rows` over the components: the pattern into (indptr, cols)
         and/or the values into (vd, vo) (see there; empty arrays are not written), split
-        into the diagonal and off-diagonal blocks, or all into vd in CSR order."""
+        into the diagonal and off-diagonal blocks, or all into vd in CSR order; or only the
+        diagonal into dg (matrix-free: the codes are local, so are the rows)."""
         g = self.grid
-        row0 = self.x.getOwnershipRange()[0]
+        codes = self.codes if dg is None else self.A.getPythonContext().codes
+        dg = np.zeros(0) if dg is None else dg
+        row0 = self.x.getOwnershipRange()[0] if dg.size == 0 else 0
         c0, c1 = self.x.getOwnershipRange() if split else (-(1 << 62), 1 << 62)
         pos = np.zeros(3, dtype=np.int64)
         for d in range(g.dim):
-            stress_rows(d, *self.codes, mu, inv_rho[d], self.own[d], self.rest[d], g.dim,
+            stress_rows(d, *codes, mu, inv_rho[d], self.own[d], self.rest[d], g.dim,
                         dt / g.h**2, row0 + self.offsets[d], self.offsets[d], pos, indptr,
-                        cols, vd, vo, c0, c1, self.upper, *self.scratch)
+                        cols, vd, vo, dg, c0, c1, self.upper, *self.scratch)
         return pos
 
     def _assemble(self, mu, inv_rho, dt):
@@ -178,6 +192,10 @@ class Viscosity:
         first call from a CSR of columns that is then dropped. Where PETSc's arrays cannot be
         reached the values go through a CSR of the caller's and `setValuesCSR`."""
         PETSc = petsc()
+        if self.matrix_free:
+            self.A.getPythonContext().set(mu, inv_rho, dt)
+            self.A.assemble()  # a new state: Jacobi takes the new diagonal
+            return
         none_i, none_f = np.zeros(0, dtype=PETSc.IntType), np.zeros(0)
         if self.A is None:
             n = self.x.getLocalSize()
@@ -218,7 +236,8 @@ class Viscosity:
         PETSc = petsc()
         g = self.grid
         t0 = time.perf_counter()
-        self._assemble(mu, inv_rho, dt)
+        with log_event("viscosity_matrix"):
+            self._assemble(mu, inv_rho, dt)
         ksp = self.ksp
         ksp.setOperators(self.A)  # new values: the preconditioner is set up anew
         u, v, w = vel.arrays()
@@ -237,7 +256,8 @@ class Viscosity:
                 w[...] = inv_rho[d][g.faces[d].owned]
             self.test.start(ksp, self.b.norm(), self.tol, weights=self.inv_rho)
         try:
-            ksp.solve(self.b, self.x)
+            with log_event("viscosity_solve"):
+                ksp.solve(self.b, self.x)
         except PETSc.Error as exc:
             raise SolverError(f"viscosity solve (-{self.prefix}) failed: "
                               f"{str(exc).strip().splitlines()[-1]}") from None
@@ -253,6 +273,67 @@ class Viscosity:
             vel[d].owned[...] += x
         self.stats = {"iterations": int(its), "solve_s": time.perf_counter() - t0}
         return self.stats
+
+
+class _Product:
+    """R - dt S without its matrix (viscosity.matrix = "none"): petsc4py's context of a shell
+    matrix whose product is `kernels.stress.stress_product` on the increment's ghosted arrays,
+    filled by `gather_codes` from the ghost codes made local: +-(local index + 1) into [the
+    vector's local part, the values of other ranks' rows it reads], the latter brought by
+    one PETSc scatter. So every ghost is what the assembled matrix's column says, and the
+    product equals the matrix's to round-off. The diagonal (Jacobi) comes from the row kernel.
+    Holds 3 ghosted index and 3 ghosted value arrays instead of the matrix (7.4 entries of 12
+    B a row as sbaij)."""
+
+    def __init__(self, visc):
+        PETSc = petsc()
+        self.v, g = visc, visc.grid
+        r0, r1 = visc.x.getOwnershipRange()
+        n = r1 - r0
+        rows = [np.abs(c) - 1 for c in visc.codes[:g.dim]]  # -1 where held at zero
+        far = np.unique(np.concatenate([r[(r >= 0) & ((r < r0) | (r >= r1))] for r in rows]))
+        self.ghosts = PETSc.Vec().createSeq(len(far), comm=PETSc.COMM_SELF)
+        index = PETSc.IS().createGeneral(far.astype(PETSc.IntType), comm=PETSc.COMM_SELF)
+        self.scatter = PETSc.Scatter().create(visc.x, index, self.ghosts, None)
+        self.codes, self.work, self.box = [], [], []
+        for d in range(g.dim):
+            r, c = rows[d], visc.codes[d]
+            local = np.where((r >= r0) & (r < r1), r - r0, n + np.searchsorted(far, r))
+            self.codes.append((np.sign(c) * (local + 1)).astype(np.int32))
+            self.work.append(np.zeros(g.faces[d].array_shape))
+            i0, i1, j0, j1, k0, k1 = visc.own[d]  # the owned block and one layer around it
+            sh = g.faces[d].array_shape[::-1]
+            lo = [max(a - 1, 0) for a in (i0, j0, k0)]
+            hi = [min(b + 1, m) for b, m in zip((i1, j1, k1), sh)]
+            self.box.append((lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]))
+        if g.dim == 2:
+            self.codes.append(np.zeros((1, 1, 1), dtype=np.int32))
+            self.work.append(np.zeros((1, 1, 1)))
+        visc.codes = None  # the matrix's columns are not needed any more
+
+    def set(self, mu, inv_rho, dt):
+        self.mu, self.inv_rho, self.dt = mu, inv_rho, dt
+
+    def mult(self, mat, x, y):
+        PETSc = petsc()
+        v, g = self.v, self.v.grid
+        self.scatter.scatter(x, self.ghosts, addv=PETSc.InsertMode.INSERT,
+                             mode=PETSc.ScatterMode.FORWARD)
+        xl, gl = x.getArray(readonly=True), self.ghosts.getArray(readonly=True)
+        for d in range(g.dim):
+            gather_codes(self.codes[d], xl, gl, self.work[d], self.box[d])
+        c = self.dt / g.h**2
+        for d, (xd, yd) in enumerate(zip(v._split(x, readonly=True), v._split(y))):
+            stress_product(d, *self.work, xd, self.mu, self.inv_rho[d], v.own[d], v.rest[d],
+                           g.dim, c, yd)
+
+    multTranspose = mult  # R - dt S is symmetric
+
+    def getDiagonal(self, mat, diag):
+        v = self.v
+        none_i, none_f = np.zeros(0, dtype=petsc().IntType), np.zeros(0)
+        v._rows(self.mu, self.inv_rho, self.dt, none_i, none_i, none_f, none_f,
+                dg=diag.getArray())
 
 
 def off_block(indptr, cols, own):

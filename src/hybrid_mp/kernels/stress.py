@@ -16,32 +16,78 @@ def add_viscous_stress(d, u, v, w, mu, inv_rho, out, i0, i1, j0, j1, k0, k1, dim
     on the edges between, with mu there the mean of the four cells around the edge.
     """
     comps = (u, v, w)
-    U = comps[d]
-    dx, dy, dz = (1, 0, 0) if d == 0 else ((0, 1, 0) if d == 1 else (0, 0, 1))
     for k in range(k0, k1):
         for j in range(j0, j1):
             for i in range(i0, i1):
-                uc = U[k, j, i]
-                s = 2.0 * (mu[k, j, i] * (U[k + dz, j + dy, i + dx] - uc)
-                           - mu[k - dz, j - dy, i - dx] * (uc - U[k - dz, j - dy, i - dx]))
-                for a in range(dim):
-                    if a == d:
-                        continue
-                    A = comps[a]
-                    ax, ay, az = (1, 0, 0) if a == 0 else ((0, 1, 0) if a == 1 else (0, 0, 1))
-                    mu_lo = 0.25 * (mu[k, j, i] + mu[k - dz, j - dy, i - dx]
-                                    + mu[k - az, j - ay, i - ax]
-                                    + mu[k - az - dz, j - ay - dy, i - ax - dx])
-                    tau_lo = mu_lo * ((uc - U[k - az, j - ay, i - ax])
-                                      + (A[k, j, i] - A[k - dz, j - dy, i - dx]))
-                    mu_hi = 0.25 * (mu[k + az, j + ay, i + ax]
-                                    + mu[k + az - dz, j + ay - dy, i + ax - dx]
-                                    + mu[k, j, i] + mu[k - dz, j - dy, i - dx])
-                    tau_hi = mu_hi * ((U[k + az, j + ay, i + ax] - uc)
-                                      + (A[k + az, j + ay, i + ax]
-                                         - A[k + az - dz, j + ay - dy, i + ax - dx]))
-                    s += tau_hi - tau_lo
-                out[k, j, i] += c * inv_rho[k, j, i] * s
+                out[k, j, i] += c * inv_rho[k, j, i] * _stress(d, comps, mu, k, j, i, dim)
+
+
+@inline
+def _stress(d, comps, mu, k, j, i, dim):
+    """(div (mu (grad u + grad u^T)))_d times h^2 at face (k, j, i) of component d."""
+    U = comps[d]
+    dx, dy, dz = (1, 0, 0) if d == 0 else ((0, 1, 0) if d == 1 else (0, 0, 1))
+    uc = U[k, j, i]
+    s = 2.0 * (mu[k, j, i] * (U[k + dz, j + dy, i + dx] - uc)
+               - mu[k - dz, j - dy, i - dx] * (uc - U[k - dz, j - dy, i - dx]))
+    for a in range(dim):
+        if a == d:
+            continue
+        A = comps[a]
+        ax, ay, az = (1, 0, 0) if a == 0 else ((0, 1, 0) if a == 1 else (0, 0, 1))
+        mu_lo = 0.25 * (mu[k, j, i] + mu[k - dz, j - dy, i - dx]
+                        + mu[k - az, j - ay, i - ax]
+                        + mu[k - az - dz, j - ay - dy, i - ax - dx])
+        tau_lo = mu_lo * ((uc - U[k - az, j - ay, i - ax])
+                          + (A[k, j, i] - A[k - dz, j - dy, i - dx]))
+        mu_hi = 0.25 * (mu[k + az, j + ay, i + ax]
+                        + mu[k + az - dz, j + ay - dy, i + ax - dx]
+                        + mu[k, j, i] + mu[k - dz, j - dy, i - dx])
+        tau_hi = mu_hi * ((U[k + az, j + ay, i + ax] - uc)
+                          + (A[k + az, j + ay, i + ax]
+                             - A[k + az - dz, j + ay - dy, i + ax - dx]))
+        s += tau_hi - tau_lo
+    return s
+
+
+@kernel
+def gather_codes(codes, x, ghosts, out, box):
+    """out[p] = x's value at the point whose local code is codes[p] (see `stress_product`),
+    on the points of box = (i0, i1, j0, j1, k0, k1); 0 where the code is 0."""
+    n = x.size
+    i0, i1, j0, j1, k0, k1 = box
+    for k in range(k0, k1):
+        for j in range(j0, j1):
+            for i in range(i0, i1):
+                code = codes[k, j, i]
+                if code == 0:
+                    out[k, j, i] = 0.0
+                    continue
+                at = abs(code) - 1
+                val = x[at] if at < n else ghosts[at - n]
+                out[k, j, i] = val if code > 0 else -val
+
+
+@kernel
+def stress_product(d, u, v, w, x, mu, inv_rho, own, rest, dim, c, y):
+    """y = (R - c S) x on the owned faces of component d, R = diag(rho): the implicit step's
+    operator without its matrix. u, v, w: ghosted arrays of x with the fixed faces (walls,
+    inflow planes) at zero and every ghost refreshed, made by `gather_codes` from local codes
+    +-(index + 1) into [x's local part, its ghost values from other ranks] (a wall mirror's
+    sign included); x, y: (z, y, x) blocks of the owned faces of component d in the local
+    vectors; own / rest: the owned and the interior bounds (i0, i1, j0, j1, k0, k1). A fixed
+    face's row is rho x."""
+    comps = (u, v, w)
+    oi0, oi1, oj0, oj1, ok0, ok1 = own
+    i0, i1, j0, j1, k0, k1 = rest
+    for k in range(ok0, ok1):
+        for j in range(oj0, oj1):
+            for i in range(oi0, oi1):
+                xa = x[k - ok0, j - oj0, i - oi0]
+                val = (1.0 / inv_rho[k, j, i]) * xa  # rho x, as the matrix's rows
+                if i0 <= i < i1 and j0 <= j < j1 and k0 <= k < k1:
+                    val -= c * _stress(d, comps, mu, k, j, i, dim)
+                y[k - ok0, j - oj0, i - oi0] = val
 
 
 @inline
@@ -61,7 +107,7 @@ def _push(ce, cv, n, code, coef):
 
 @kernel
 def stress_rows(d, eu, ev, ew, mu, inv_rho, own, rest, dim, c, row0, r0, pos, indptr, cols,
-                vd, vo, c0, c1, upper, ce, cv):
+                vd, vo, dg, c0, c1, upper, ce, cv):
     """The rows of R - c S (S the stress of `add_viscous_stress`, R = diag(rho)) for the owned
     faces of component d, in CSR, for the implicit step's matrix.
 
@@ -81,14 +127,15 @@ def stress_rows(d, eu, ev, ew, mu, inv_rho, own, rest, dim, c, row0, r0, pos, in
     vd, the others to vo, each in order: the value arrays of PETSc's diagonal and
     off-diagonal blocks (`core.aij`). upper: only the entries whose column is at least the row
     (the upper triangle with the diagonal, what a symmetric SBAIJ matrix stores; the diagonal
-    is then each row's first entry, as SBAIJ wants it)."""
+    is then each row's first entry, as SBAIJ wants it). dg (when not empty): each row's
+    diagonal entry at its local row (a matrix-free operator's Jacobi preconditioner)."""
     comps = (eu, ev, ew)
     E = comps[d]
     st = ((1, 0, 0), (0, 1, 0), (0, 0, 1))  # unit offsets (x, y, z) per axis
     dx, dy, dz = st[d]
     oi0, oi1, oj0, oj1, ok0, ok1 = own
     i0, i1, j0, j1, k0, k1 = rest
-    pattern, values = cols.size > 0, vd.size > 0
+    pattern, values, diagonal = cols.size > 0, vd.size > 0, dg.size > 0
     r, p, pd, po = r0, pos[0], pos[1], pos[2]
     for k in range(ok0, ok1):
         for j in range(oj0, oj1):
@@ -101,6 +148,8 @@ def stress_rows(d, eu, ev, ew, mu, inv_rho, own, rest, dim, c, row0, r0, pos, in
                         indptr[r + 1] = p + 1
                     if values:
                         vd[pd] = rho
+                    if diagonal:
+                        dg[r] = rho
                     p += 1
                     pd += 1
                     r += 1
@@ -168,6 +217,8 @@ def stress_rows(d, eu, ev, ew, mu, inv_rho, own, rest, dim, c, row0, r0, pos, in
                     while s < n and ce[s] == col:
                         val -= c * cv[s]
                         s += 1
+                    if diagonal and col == row:
+                        dg[r] = val
                     if upper and col < row:
                         continue
                     if pattern:
