@@ -31,7 +31,7 @@
   when mu's ghosts hold their cells' values and dt is every rank's, as in a run. "none"
   holds no matrix: a PETSc shell whose product is the stress kernel on the increment's
   ghosts, gathered through the same ghost codes (`_Product`; equal to the matrix's product
-  to round-off), preconditioned by Jacobi (the diagonal from the row kernel); PCs that need
+  to round-off), preconditioned by Jacobi; PCs that need
   the matrix's entries (sor, icc, hypre) are not available with it.
   `tol` > 0 also stops the solve, after at least one iteration, once max over the faces of
   |r| / rho <= tol (the velocity's residual in velocity units, in the max norm, as Basilisk's
@@ -46,8 +46,8 @@ from hybrid_mp.core.aij import AIJValues
 from hybrid_mp.core.krylov import MaxNormTest
 from hybrid_mp.core.profiling import log_event
 from hybrid_mp.errors import SolverError, UsageError
-from hybrid_mp.kernels.stress import (add_viscous_stress, gather_codes, stress_product,
-                                      stress_rows)
+from hybrid_mp.kernels.stress import (add_viscous_stress, gather_codes, stress_diagonal,
+                                      stress_product, stress_rows)
 from hybrid_mp.stack import petsc
 
 SCHEMES = ("explicit", "implicit")
@@ -169,21 +169,18 @@ class Viscosity:
             out.append(np.zeros((1, 1, 1), dtype=np.int64))
         return out
 
-    def _rows(self, mu, inv_rho, dt, indptr, cols, vd, vo, split=True, dg=None):
+    def _rows(self, mu, inv_rho, dt, indptr, cols, vd, vo, split=True):
         """One sweep of `stress_rows` over the components: the pattern into (indptr, cols)
         and/or the values into (vd, vo) (see there; empty arrays are not written), split
-        into the diagonal and off-diagonal blocks, or all into vd in CSR order; or only the
-        diagonal into dg (matrix-free: the codes are local, so are the rows)."""
+        into the diagonal and off-diagonal blocks, or all into vd in CSR order."""
         g = self.grid
-        codes = self.codes if dg is None else self.A.getPythonContext().codes
-        dg = np.zeros(0) if dg is None else dg
-        row0 = self.x.getOwnershipRange()[0] if dg.size == 0 else 0
+        row0 = self.x.getOwnershipRange()[0]
         c0, c1 = self.x.getOwnershipRange() if split else (-(1 << 62), 1 << 62)
         pos = np.zeros(3, dtype=np.int64)
         for d in range(g.dim):
-            stress_rows(d, *codes, mu, inv_rho[d], self.own[d], self.rest[d], g.dim,
+            stress_rows(d, *self.codes, mu, inv_rho[d], self.own[d], self.rest[d], g.dim,
                         dt / g.h**2, row0 + self.offsets[d], self.offsets[d], pos, indptr,
-                        cols, vd, vo, dg, c0, c1, self.upper, *self.scratch)
+                        cols, vd, vo, c0, c1, self.upper, *self.scratch)
         return pos
 
     def _assemble(self, mu, inv_rho, dt):
@@ -281,7 +278,7 @@ class _Product:
     filled by `gather_codes` from the ghost codes made local: +-(local index + 1) into [the
     vector's local part, the values of other ranks' rows it reads], the latter brought by
     one PETSc scatter. So every ghost is what the assembled matrix's column says, and the
-    product equals the matrix's to round-off. The diagonal (Jacobi) comes from the row kernel.
+    product equals the matrix's to round-off. The diagonal (Jacobi): `stress_diagonal`.
     Holds 3 ghosted index and 3 ghosted value arrays instead of the matrix (7.4 entries of 12
     B a row as sbaij)."""
 
@@ -330,10 +327,11 @@ class _Product:
     multTranspose = mult  # R - dt S is symmetric
 
     def getDiagonal(self, mat, diag):
-        v = self.v
-        none_i, none_f = np.zeros(0, dtype=petsc().IntType), np.zeros(0)
-        v._rows(self.mu, self.inv_rho, self.dt, none_i, none_i, none_f, none_f,
-                dg=diag.getArray())
+        v, g = self.v, self.v.grid
+        c = self.dt / g.h**2
+        for d, dd in enumerate(v._split(diag)):
+            stress_diagonal(d, self.codes[d], self.mu, self.inv_rho[d], v.own[d], v.rest[d],
+                            g.dim, c, dd)
 
 
 def off_block(indptr, cols, own):

@@ -2,10 +2,10 @@
 (the explicit step, the implicit step's right-hand side) and the rows of the implicit step's
 matrix R - dt S, assembled from the same stencil."""
 
-from hybrid_mp.kernels import inline, jit, kernel
+from hybrid_mp.kernels import inline, kernel
 
 
-@jit
+@kernel
 def add_viscous_stress(d, u, v, w, mu, inv_rho, out, i0, i1, j0, j1, k0, k1, dim, c):
     """out[f] += c * inv_rho[f] * (div (mu (grad u + grad u^T)))_d on faces f of component d.
 
@@ -15,38 +15,49 @@ def add_viscous_stress(d, u, v, w, mu, inv_rho, out, i0, i1, j0, j1, k0, k1, dim
     The normal stress 2 mu du_d/dx_d sits at cell centres, the shear mu (du_d/dx_a + du_a/dx_d)
     on the edges between, with mu there the mean of the four cells around the edge.
     """
-    comps = (u, v, w)
+    U, A, B, dx, dy, dz, ax, ay, az, bx, by, bz = _axes(d, u, v, w)
     for k in range(k0, k1):
         for j in range(j0, j1):
             for i in range(i0, i1):
-                out[k, j, i] += c * inv_rho[k, j, i] * _stress(d, comps, mu, k, j, i, dim)
+                out[k, j, i] += c * inv_rho[k, j, i] * _stress(
+                    U, A, B, mu, k, j, i, dx, dy, dz, ax, ay, az, bx, by, bz, dim)
 
 
 @inline
-def _stress(d, comps, mu, k, j, i, dim):
-    """(div (mu (grad u + grad u^T)))_d times h^2 at face (k, j, i) of component d."""
-    U = comps[d]
-    dx, dy, dz = (1, 0, 0) if d == 0 else ((0, 1, 0) if d == 1 else (0, 0, 1))
+def _axes(d, u, v, w):
+    """Component d's array U, the other two A, B (ascending axes; in 2D B is unused) and the
+    unit offsets (x, y, z) of d, A's axis and B's: chosen once, outside the loops (indexing a
+    tuple of arrays by a run-time axis inside them made the kernel ~4x slower)."""
+    if d == 0:
+        return u, v, w, 1, 0, 0, 0, 1, 0, 0, 0, 1
+    if d == 1:
+        return v, u, w, 0, 1, 0, 1, 0, 0, 0, 0, 1
+    return w, u, v, 0, 0, 1, 1, 0, 0, 0, 1, 0
+
+
+@inline
+def _shear(U, A, mu, k, j, i, dx, dy, dz, ax, ay, az, uc, m0, mm):
+    """tau_hi - tau_lo: the shear stresses mu (du_d/dx_a + du_a/dx_d) on the edges above and
+    below face (k, j, i) along axis a, mu there the mean of the four cells around the edge."""
+    mu_lo = 0.25 * (m0 + mm + mu[k - az, j - ay, i - ax]
+                    + mu[k - az - dz, j - ay - dy, i - ax - dx])
+    tau_lo = mu_lo * ((uc - U[k - az, j - ay, i - ax]) + (A[k, j, i] - A[k - dz, j - dy, i - dx]))
+    mu_hi = 0.25 * (mu[k + az, j + ay, i + ax] + mu[k + az - dz, j + ay - dy, i + ax - dx]
+                    + m0 + mm)
+    tau_hi = mu_hi * ((U[k + az, j + ay, i + ax] - uc)
+                      + (A[k + az, j + ay, i + ax] - A[k + az - dz, j + ay - dy, i + ax - dx]))
+    return tau_hi - tau_lo
+
+
+@inline
+def _stress(U, A, B, mu, k, j, i, dx, dy, dz, ax, ay, az, bx, by, bz, dim):
+    """(div (mu (grad u + grad u^T)))_d times h^2 at face (k, j, i) of component d (`_axes`)."""
     uc = U[k, j, i]
-    s = 2.0 * (mu[k, j, i] * (U[k + dz, j + dy, i + dx] - uc)
-               - mu[k - dz, j - dy, i - dx] * (uc - U[k - dz, j - dy, i - dx]))
-    for a in range(dim):
-        if a == d:
-            continue
-        A = comps[a]
-        ax, ay, az = (1, 0, 0) if a == 0 else ((0, 1, 0) if a == 1 else (0, 0, 1))
-        mu_lo = 0.25 * (mu[k, j, i] + mu[k - dz, j - dy, i - dx]
-                        + mu[k - az, j - ay, i - ax]
-                        + mu[k - az - dz, j - ay - dy, i - ax - dx])
-        tau_lo = mu_lo * ((uc - U[k - az, j - ay, i - ax])
-                          + (A[k, j, i] - A[k - dz, j - dy, i - dx]))
-        mu_hi = 0.25 * (mu[k + az, j + ay, i + ax]
-                        + mu[k + az - dz, j + ay - dy, i + ax - dx]
-                        + mu[k, j, i] + mu[k - dz, j - dy, i - dx])
-        tau_hi = mu_hi * ((U[k + az, j + ay, i + ax] - uc)
-                          + (A[k + az, j + ay, i + ax]
-                             - A[k + az - dz, j + ay - dy, i + ax - dx]))
-        s += tau_hi - tau_lo
+    m0, mm = mu[k, j, i], mu[k - dz, j - dy, i - dx]
+    s = 2.0 * (m0 * (U[k + dz, j + dy, i + dx] - uc) - mm * (uc - U[k - dz, j - dy, i - dx]))
+    s += _shear(U, A, mu, k, j, i, dx, dy, dz, ax, ay, az, uc, m0, mm)
+    if dim == 3:
+        s += _shear(U, B, mu, k, j, i, dx, dy, dz, bx, by, bz, uc, m0, mm)
     return s
 
 
@@ -77,7 +88,7 @@ def stress_product(d, u, v, w, x, mu, inv_rho, own, rest, dim, c, y):
     sign included); x, y: (z, y, x) blocks of the owned faces of component d in the local
     vectors; own / rest: the owned and the interior bounds (i0, i1, j0, j1, k0, k1). A fixed
     face's row is rho x."""
-    comps = (u, v, w)
+    U, A, B, dx, dy, dz, ax, ay, az, bx, by, bz = _axes(d, u, v, w)
     oi0, oi1, oj0, oj1, ok0, ok1 = own
     i0, i1, j0, j1, k0, k1 = rest
     for k in range(ok0, ok1):
@@ -86,7 +97,8 @@ def stress_product(d, u, v, w, x, mu, inv_rho, own, rest, dim, c, y):
                 xa = x[k - ok0, j - oj0, i - oi0]
                 val = (1.0 / inv_rho[k, j, i]) * xa  # rho x, as the matrix's rows
                 if i0 <= i < i1 and j0 <= j < j1 and k0 <= k < k1:
-                    val -= c * _stress(d, comps, mu, k, j, i, dim)
+                    val -= c * _stress(U, A, B, mu, k, j, i, dx, dy, dz, ax, ay, az, bx, by,
+                                       bz, dim)
                 y[k - ok0, j - oj0, i - oi0] = val
 
 
@@ -107,7 +119,7 @@ def _push(ce, cv, n, code, coef):
 
 @kernel
 def stress_rows(d, eu, ev, ew, mu, inv_rho, own, rest, dim, c, row0, r0, pos, indptr, cols,
-                vd, vo, dg, c0, c1, upper, ce, cv):
+                vd, vo, c0, c1, upper, ce, cv):
     """The rows of R - c S (S the stress of `add_viscous_stress`, R = diag(rho)) for the owned
     faces of component d, in CSR, for the implicit step's matrix.
 
@@ -127,15 +139,14 @@ def stress_rows(d, eu, ev, ew, mu, inv_rho, own, rest, dim, c, row0, r0, pos, in
     vd, the others to vo, each in order: the value arrays of PETSc's diagonal and
     off-diagonal blocks (`core.aij`). upper: only the entries whose column is at least the row
     (the upper triangle with the diagonal, what a symmetric SBAIJ matrix stores; the diagonal
-    is then each row's first entry, as SBAIJ wants it). dg (when not empty): each row's
-    diagonal entry at its local row (a matrix-free operator's Jacobi preconditioner)."""
+    is then each row's first entry, as SBAIJ wants it)."""
     comps = (eu, ev, ew)
     E = comps[d]
     st = ((1, 0, 0), (0, 1, 0), (0, 0, 1))  # unit offsets (x, y, z) per axis
     dx, dy, dz = st[d]
     oi0, oi1, oj0, oj1, ok0, ok1 = own
     i0, i1, j0, j1, k0, k1 = rest
-    pattern, values, diagonal = cols.size > 0, vd.size > 0, dg.size > 0
+    pattern, values = cols.size > 0, vd.size > 0
     r, p, pd, po = r0, pos[0], pos[1], pos[2]
     for k in range(ok0, ok1):
         for j in range(oj0, oj1):
@@ -148,8 +159,6 @@ def stress_rows(d, eu, ev, ew, mu, inv_rho, own, rest, dim, c, row0, r0, pos, in
                         indptr[r + 1] = p + 1
                     if values:
                         vd[pd] = rho
-                    if diagonal:
-                        dg[r] = rho
                     p += 1
                     pd += 1
                     r += 1
@@ -217,8 +226,6 @@ def stress_rows(d, eu, ev, ew, mu, inv_rho, own, rest, dim, c, row0, r0, pos, in
                     while s < n and ce[s] == col:
                         val -= c * cv[s]
                         s += 1
-                    if diagonal and col == row:
-                        dg[r] = val
                     if upper and col < row:
                         continue
                     if pattern:
@@ -236,3 +243,49 @@ def stress_rows(d, eu, ev, ew, mu, inv_rho, own, rest, dim, c, row0, r0, pos, in
                 if pattern:
                     indptr[r] = p
     pos[0], pos[1], pos[2] = p, pd, po
+
+
+@kernel
+def stress_diagonal(d, codes, mu, inv_rho, own, rest, dim, c, dg):
+    """The diagonal of R - c S (`stress_product`'s operator) on the owned faces of component
+    d, into their (z, y, x) block dg: rho - c times the centre's coefficient and those of the
+    neighbours along the stencil whose code is this face's own (+-: a wall mirror of the face
+    itself), as `stress_rows` merges them. codes: component d's ghosted local codes."""
+    oi0, oi1, oj0, oj1, ok0, ok1 = own
+    i0, i1, j0, j1, k0, k1 = rest
+    _, _, _, dx, dy, dz, ax, ay, az, bx, by, bz = _axes(d, mu, mu, mu)
+    for k in range(ok0, ok1):
+        for j in range(oj0, oj1):
+            for i in range(oi0, oi1):
+                rho = 1.0 / inv_rho[k, j, i]
+                if not (i0 <= i < i1 and j0 <= j < j1 and k0 <= k < k1):
+                    dg[k - ok0, j - oj0, i - oi0] = rho
+                    continue
+                me = codes[k, j, i]
+                m0, mm = mu[k, j, i], mu[k - dz, j - dy, i - dx]
+                coef = -2.0 * (m0 + mm)
+                coef += _self(me, codes[k - dz, j - dy, i - dx], 2.0 * mm)
+                coef += _self(me, codes[k + dz, j + dy, i + dx], 2.0 * m0)
+                coef += _self_shear(codes, mu, k, j, i, dx, dy, dz, ax, ay, az, me, m0, mm)
+                if dim == 3:
+                    coef += _self_shear(codes, mu, k, j, i, dx, dy, dz, bx, by, bz, me, m0, mm)
+                dg[k - ok0, j - oj0, i - oi0] = rho - c * coef
+
+
+@inline
+def _self_shear(codes, mu, k, j, i, dx, dy, dz, ax, ay, az, me, m0, mm):
+    """The shear terms along axis a of the diagonal (`stress_diagonal`): minus the two edge
+    viscosities, plus the neighbours' that are this face or its mirror."""
+    mu_lo = 0.25 * (m0 + mm + mu[k - az, j - ay, i - ax]
+                    + mu[k - az - dz, j - ay - dy, i - ax - dx])
+    mu_hi = 0.25 * (mu[k + az, j + ay, i + ax] + mu[k + az - dz, j + ay - dy, i + ax - dx]
+                    + m0 + mm)
+    return (_self(me, codes[k - az, j - ay, i - ax], mu_lo)
+            + _self(me, codes[k + az, j + ay, i + ax], mu_hi) - (mu_lo + mu_hi))
+
+
+@inline
+def _self(me, code, coef):
+    """A neighbour's coefficient as it adds to the diagonal: +coef if it is this face, -coef
+    if it is this face's negated mirror, else 0."""
+    return coef if code == me else (-coef if code == -me else 0.0)
