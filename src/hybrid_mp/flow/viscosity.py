@@ -46,8 +46,8 @@ from hybrid_mp.core.aij import AIJValues
 from hybrid_mp.core.krylov import MaxNormTest
 from hybrid_mp.core.profiling import log_event
 from hybrid_mp.errors import SolverError, UsageError
-from hybrid_mp.kernels.stress import (add_viscous_stress, gather_codes, stress_diagonal,
-                                      stress_product, stress_rows)
+from hybrid_mp.kernels.stress import (add_viscous_stress, edge_viscosity, gather_codes,
+                                      stress_diagonal, stress_product, stress_rows)
 from hybrid_mp.stack import petsc
 
 SCHEMES = ("explicit", "implicit")
@@ -306,10 +306,14 @@ class _Product:
         if g.dim == 2:
             self.codes.append(np.zeros((1, 1, 1), dtype=np.int32))
             self.work.append(np.zeros((1, 1, 1)))
+        # mu on the edges along each axis (the z axis in 2D), once per step
+        self.edges = [np.zeros(g.cells.array_shape) for _ in range(1 if g.dim == 2 else 3)]
         visc.codes = None  # the matrix's columns are not needed any more
 
     def set(self, mu, inv_rho, dt):
         self.mu, self.inv_rho, self.dt = mu, inv_rho, dt
+        for e, out in enumerate(self.edges):
+            edge_viscosity(mu, 2 if self.v.grid.dim == 2 else e, out)
 
     def mult(self, mat, x, y):
         PETSc = petsc()
@@ -321,8 +325,13 @@ class _Product:
             gather_codes(self.codes[d], xl, gl, self.work[d], self.box[d])
         c = self.dt / g.h**2
         for d, (xd, yd) in enumerate(zip(v._split(x, readonly=True), v._split(y))):
-            stress_product(d, *self.work, xd, self.mu, self.inv_rho[d], v.own[d], v.rest[d],
-                           g.dim, c, yd)
+            if g.dim == 2:
+                ea = eb = self.edges[0]
+            else:  # the edges along the third axis of (d, a) and of (d, b)
+                a, b = [e for e in range(3) if e != d]
+                ea, eb = self.edges[3 - d - a], self.edges[3 - d - b]
+            stress_product(d, *self.work, xd, self.mu, ea, eb, self.inv_rho[d], v.own[d],
+                           v.rest[d], g.dim, c, yd)
 
     multTranspose = mult  # R - dt S is symmetric
 

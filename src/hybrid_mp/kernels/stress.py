@@ -19,8 +19,40 @@ def add_viscous_stress(d, u, v, w, mu, inv_rho, out, i0, i1, j0, j1, k0, k1, dim
     for k in range(k0, k1):
         for j in range(j0, j1):
             for i in range(i0, i1):
+                m0, mm = mu[k, j, i], mu[k - dz, j - dy, i - dx]
+                lo_a, hi_a = _edge_mu(mu, k, j, i, dx, dy, dz, ax, ay, az, m0, mm)
+                lo_b = hi_b = 0.0
+                if dim == 3:
+                    lo_b, hi_b = _edge_mu(mu, k, j, i, dx, dy, dz, bx, by, bz, m0, mm)
                 out[k, j, i] += c * inv_rho[k, j, i] * _stress(
-                    U, A, B, mu, k, j, i, dx, dy, dz, ax, ay, az, bx, by, bz, dim)
+                    U, A, B, k, j, i, dx, dy, dz, ax, ay, az, bx, by, bz, m0, mm, lo_a, hi_a,
+                    lo_b, hi_b, dim)
+
+
+@inline
+def _edge_mu(mu, k, j, i, dx, dy, dz, ax, ay, az, m0, mm):
+    """mu on the edges below and above face (k, j, i) of component d along axis a: the mean
+    of the four cells around each (m0, mm: the cells above and below the face)."""
+    lo = 0.25 * (m0 + mm + mu[k - az, j - ay, i - ax] + mu[k - az - dz, j - ay - dy, i - ax - dx])
+    hi = 0.25 * (mu[k + az, j + ay, i + ax] + mu[k + az - dz, j + ay - dy, i + ax - dx] + m0 + mm)
+    return lo, hi
+
+
+@kernel
+def edge_viscosity(mu, e, out):
+    """out = mu on the edges along axis e (the z axis in 2D), each the mean of its four
+    cells: out[k, j, i] is the edge at the lower corner of cell (k, j, i) between the other
+    two axes p < q, from cells (k, j, i), -p, -q, -p-q (the first layer is left alone). What
+    `_edge_mu` computes per face, once per cell (`stress_product`)."""
+    px, py, pz = (0, 1, 0) if e == 0 else (1, 0, 0)
+    qx, qy, qz = (0, 1, 0) if e == 2 else (0, 0, 1)
+    nk, nj, ni = mu.shape
+    for k in range(pz + qz, nk):
+        for j in range(py + qy, nj):
+            for i in range(px + qx, ni):
+                out[k, j, i] = 0.25 * (mu[k, j, i] + mu[k - pz, j - py, i - px]
+                                       + mu[k - qz, j - qy, i - qx]
+                                       + mu[k - pz - qz, j - py - qy, i - px - qx])
 
 
 @inline
@@ -36,28 +68,26 @@ def _axes(d, u, v, w):
 
 
 @inline
-def _shear(U, A, mu, k, j, i, dx, dy, dz, ax, ay, az, uc, m0, mm):
+def _shear(U, A, k, j, i, dx, dy, dz, ax, ay, az, uc, mu_lo, mu_hi):
     """tau_hi - tau_lo: the shear stresses mu (du_d/dx_a + du_a/dx_d) on the edges above and
-    below face (k, j, i) along axis a, mu there the mean of the four cells around the edge."""
-    mu_lo = 0.25 * (m0 + mm + mu[k - az, j - ay, i - ax]
-                    + mu[k - az - dz, j - ay - dy, i - ax - dx])
+    below face (k, j, i) along axis a, whose viscosities are mu_hi and mu_lo."""
     tau_lo = mu_lo * ((uc - U[k - az, j - ay, i - ax]) + (A[k, j, i] - A[k - dz, j - dy, i - dx]))
-    mu_hi = 0.25 * (mu[k + az, j + ay, i + ax] + mu[k + az - dz, j + ay - dy, i + ax - dx]
-                    + m0 + mm)
     tau_hi = mu_hi * ((U[k + az, j + ay, i + ax] - uc)
                       + (A[k + az, j + ay, i + ax] - A[k + az - dz, j + ay - dy, i + ax - dx]))
     return tau_hi - tau_lo
 
 
 @inline
-def _stress(U, A, B, mu, k, j, i, dx, dy, dz, ax, ay, az, bx, by, bz, dim):
-    """(div (mu (grad u + grad u^T)))_d times h^2 at face (k, j, i) of component d (`_axes`)."""
+def _stress(U, A, B, k, j, i, dx, dy, dz, ax, ay, az, bx, by, bz, m0, mm, lo_a, hi_a, lo_b,
+            hi_b, dim):
+    """(div (mu (grad u + grad u^T)))_d times h^2 at face (k, j, i) of component d (`_axes`):
+    m0, mm the viscosities of the cells above and below it, lo / hi those of the edges along
+    the other axes a and b (`_edge_mu`)."""
     uc = U[k, j, i]
-    m0, mm = mu[k, j, i], mu[k - dz, j - dy, i - dx]
     s = 2.0 * (m0 * (U[k + dz, j + dy, i + dx] - uc) - mm * (uc - U[k - dz, j - dy, i - dx]))
-    s += _shear(U, A, mu, k, j, i, dx, dy, dz, ax, ay, az, uc, m0, mm)
+    s += _shear(U, A, k, j, i, dx, dy, dz, ax, ay, az, uc, lo_a, hi_a)
     if dim == 3:
-        s += _shear(U, B, mu, k, j, i, dx, dy, dz, bx, by, bz, uc, m0, mm)
+        s += _shear(U, B, k, j, i, dx, dy, dz, bx, by, bz, uc, lo_b, hi_b)
     return s
 
 
@@ -80,14 +110,15 @@ def gather_codes(codes, x, ghosts, out, box):
 
 
 @kernel
-def stress_product(d, u, v, w, x, mu, inv_rho, own, rest, dim, c, y):
+def stress_product(d, u, v, w, x, mu, ea, eb, inv_rho, own, rest, dim, c, y):
     """y = (R - c S) x on the owned faces of component d, R = diag(rho): the implicit step's
     operator without its matrix. u, v, w: ghosted arrays of x with the fixed faces (walls,
     inflow planes) at zero and every ghost refreshed, made by `gather_codes` from local codes
     +-(index + 1) into [x's local part, its ghost values from other ranks] (a wall mirror's
-    sign included); x, y: (z, y, x) blocks of the owned faces of component d in the local
-    vectors; own / rest: the owned and the interior bounds (i0, i1, j0, j1, k0, k1). A fixed
-    face's row is rho x."""
+    sign included); ea, eb: `edge_viscosity` of the edges along the axes other than d and a,
+    d and b (`_axes`; eb unused in 2D); x, y: (z, y, x) blocks of the owned faces of
+    component d in the local vectors; own / rest: the owned and the interior bounds (i0, i1,
+    j0, j1, k0, k1). A fixed face's row is rho x."""
     U, A, B, dx, dy, dz, ax, ay, az, bx, by, bz = _axes(d, u, v, w)
     oi0, oi1, oj0, oj1, ok0, ok1 = own
     i0, i1, j0, j1, k0, k1 = rest
@@ -97,8 +128,10 @@ def stress_product(d, u, v, w, x, mu, inv_rho, own, rest, dim, c, y):
                 xa = x[k - ok0, j - oj0, i - oi0]
                 val = (1.0 / inv_rho[k, j, i]) * xa  # rho x, as the matrix's rows
                 if i0 <= i < i1 and j0 <= j < j1 and k0 <= k < k1:
-                    val -= c * _stress(U, A, B, mu, k, j, i, dx, dy, dz, ax, ay, az, bx, by,
-                                       bz, dim)
+                    val -= c * _stress(
+                        U, A, B, k, j, i, dx, dy, dz, ax, ay, az, bx, by, bz, mu[k, j, i],
+                        mu[k - dz, j - dy, i - dx], ea[k, j, i], ea[k + az, j + ay, i + ax],
+                        eb[k, j, i], eb[k + bz, j + by, i + bx], dim)
                 y[k - ok0, j - oj0, i - oi0] = val
 
 
