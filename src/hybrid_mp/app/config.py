@@ -119,7 +119,7 @@ def base_schema():
                          "velocity's residual, max over the faces of |rho (u_new - u) - dt "
                          "S(u_new)| / rho, is at most this (m/s; Basilisk's viscous "
                          "TOLERANCE; 0: off, the solve then stops at rtol only)", low=0.0),
-            "matrix": Param("none", "str", "the implicit step's operator: assembled as "
+            "matrix": Param("sbaij", "str", "the implicit step's operator: assembled as "
                             "sbaij (symmetric, its upper triangle: half the memory of aij) or "
                             "aij (every entry; for -viscosity_pc_type choices that need it, "
                             "e.g. hypre or gamg), or none (matrix-free: the stress kernel "
