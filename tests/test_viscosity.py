@@ -133,13 +133,14 @@ def velocity_residual(visc):
     return float(np.abs(r.getArray() * visc.inv_rho.getArray()).max())
 
 
+@pytest.mark.parametrize("matrix", ["sbaij", "none"])
 @pytest.mark.parametrize("tol", [1e-3, 1e-6])
-def test_tol_stops_at_the_velocity_residual_in_the_max_norm(tol):
+def test_tol_stops_at_the_velocity_residual_in_the_max_norm(tol, matrix):
     """viscosity.tol: the solve stops once max |r| / rho <= tol, before rtol = 1e-12 would,
     and a tighter tol takes more iterations; the increment is the tight solve's to within
     what tol allows (|A^-1 r| <= |r| / rho_min here, since A >= R)."""
-    _, _, tight, ref = bubble_case("implicit", 20.0, rtol=1e-12)
-    _, _, loose, visc = bubble_case("implicit", 20.0, rtol=1e-12, tol=tol)
+    _, _, tight, ref = bubble_case("implicit", 20.0, rtol=1e-12, matrix=matrix)
+    _, _, loose, visc = bubble_case("implicit", 20.0, rtol=1e-12, tol=tol, matrix=matrix)
     worst = velocity_residual(visc)
     its, its_ref = visc.stats["iterations"], ref.stats["iterations"]
     diff = max(np.abs(a - b).max() for a, b in zip(loose, tight))
@@ -295,7 +296,7 @@ RANKS_SCRIPT = textwrap.dedent("""
     from hybrid_mp.stack import init_petsc
     init_petsc([])
     from test_viscosity import bubble_case
-    g, vel, _, visc = bubble_case("implicit", 20.0, res=40, rtol=1e-12)
+    g, vel, _, visc = bubble_case("implicit", 20.0, res=40, rtol=1e-12, matrix=sys.argv[2])
     out = []
     for d, c in enumerate(vel.components):
         full = np.zeros(g.faces[d].global_shape[::-1])
@@ -308,14 +309,15 @@ RANKS_SCRIPT = textwrap.dedent("""
 
 
 @pytest.mark.mpi
-def test_implicit_step_agrees_on_1_2_and_3_ranks(mpi_script, tmp_path):
+@pytest.mark.parametrize("matrix", ["sbaij", "none"])
+def test_implicit_step_agrees_on_1_2_and_3_ranks(mpi_script, tmp_path, matrix):
     from conftest import ROOT
 
     run = mpi_script(RANKS_SCRIPT.format(tests=str(ROOT / "tests")))
     res = {}
     for n in (1, 2, 3):
         path = tmp_path / f"u{n}.npy"
-        print(n, run(nprocs=n, args=(path,)).strip())
+        print(n, run(nprocs=n, args=(path, matrix)).strip())
         res[n] = np.load(path)
     scale = np.abs(res[1]).max()
     for n in (2, 3):

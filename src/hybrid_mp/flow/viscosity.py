@@ -129,12 +129,12 @@ class Viscosity:
             self.A.setUp()
         ksp = self.ksp = PETSc.KSP().create(comm=g.comm)
         ksp.setOptionsPrefix(self.prefix)
-        opts = PETSc.Options()
-        pc = "jacobi" if self.matrix_free else "sor"
-        for key, value in {"ksp_type": "cg", "pc_type": pc,
-                           "ksp_norm_type": "unpreconditioned"}.items():
-            if not opts.hasName(self.prefix + key):
-                opts.setValue(self.prefix + key, value)
+        # the defaults set on the objects, not in the options database (where they would
+        # become the next solver's under the same prefix: sor cannot take a shell matrix);
+        # setFromOptions below lets -viscosity_ options override them
+        ksp.setType("cg")
+        ksp.getPC().setType("jacobi" if self.matrix_free else "sor")
+        ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
         ksp.setTolerances(rtol=self.rtol, max_it=10000)
         ksp.setInitialGuessNonzero(True)
         self.test = None
