@@ -133,13 +133,14 @@ def velocity_residual(visc):
     return float(np.abs(r.getArray() * visc.inv_rho.getArray()).max())
 
 
+@pytest.mark.parametrize("matrix", ["sbaij", "none"])
 @pytest.mark.parametrize("tol", [1e-3, 1e-6])
-def test_tol_stops_at_the_velocity_residual_in_the_max_norm(tol):
+def test_tol_stops_at_the_velocity_residual_in_the_max_norm(tol, matrix):
     """viscosity.tol: the solve stops once max |r| / rho <= tol, before rtol = 1e-12 would,
     and a tighter tol takes more iterations; the increment is the tight solve's to within
     what tol allows (|A^-1 r| <= |r| / rho_min here, since A >= R)."""
-    _, _, tight, ref = bubble_case("implicit", 20.0, rtol=1e-12)
-    _, _, loose, visc = bubble_case("implicit", 20.0, rtol=1e-12, tol=tol)
+    _, _, tight, ref = bubble_case("implicit", 20.0, rtol=1e-12, matrix=matrix)
+    _, _, loose, visc = bubble_case("implicit", 20.0, rtol=1e-12, tol=tol, matrix=matrix)
     worst = velocity_residual(visc)
     its, its_ref = visc.stats["iterations"], ref.stats["iterations"]
     diff = max(np.abs(a - b).max() for a, b in zip(loose, tight))
@@ -188,12 +189,13 @@ OPERATOR_CASES = {
 }
 
 
-def assembled_operator_error(case, matrix="sbaij"):
+def assembled_operator_error(case, matrix="sbaij", diagonal=False):
     """max |A x - matrix-free (R - dt S) x| / max |A x| for a random x, random mu and rho,
     and max |A x - A^T x| / max |A x| (with aij: whether the operator is symmetric, what
     sbaij's storage assumes);
     the matrix is assembled twice, first for other values (a step's values overwrite the
-    last step's in the matrix's own arrays). mu's ghosts are refreshed and dt is the same on
+    last step's in the matrix's own arrays). diagonal: instead, max |diag(A) - diag(aij's
+    A)| / max |diag| (the matrix-free operator's Jacobi diagonal). mu's ghosts are refreshed and dt is the same on
     every rank, as in a run: only then is the operator symmetric (SBAIJ stores the upper
     triangle, so a ghost that is not its cell's value would show here)."""
     size, res, periodic, boundary, prescribed = OPERATOR_CASES[case]
@@ -210,6 +212,12 @@ def assembled_operator_error(case, matrix="sbaij"):
                    for d in range(g.dim)]
         dt = same.uniform(1.0, 5.0) * explicit_limit(g.h, g.dim, 0.1)
         visc._assemble(mu, inv_rho, dt)
+    if diagonal:
+        full = Viscosity(g, boundary, prescribed, scheme="implicit", matrix="aij")
+        full._assemble(mu, inv_rho, dt)
+        a, b = visc.A.getDiagonal().getArray(), full.A.getDiagonal().getArray()
+        err = g.comm.allreduce(float(np.abs(a - b).max()), op=_max())
+        return err / g.comm.allreduce(float(np.abs(b).max()), op=_max())
     x, y = visc.A.createVecs()
     x.getArray()[...] = rng.standard_normal(x.getLocalSize())
     visc.A.mult(x, y)
@@ -229,13 +237,17 @@ def _max():
     return MPI.MAX
 
 
-@pytest.mark.parametrize("matrix", ["sbaij", "aij"])
+@pytest.mark.parametrize("matrix", ["sbaij", "aij", "none"])
 @pytest.mark.parametrize("case", sorted(OPERATOR_CASES))
 def test_assembled_matrix_is_the_matrix_free_operator(case, matrix):
     err, asym = assembled_operator_error(case, matrix)
     print(f"{case}, {matrix}: max |A x - (R - dt S) x| / max |A x| = {err:.2e}, "
           f"max |A x - A^T x| / max |A x| = {asym:.2e}")
     assert err < 1e-14 and asym < 1e-14
+    if matrix == "none":
+        err = assembled_operator_error(case, matrix, diagonal=True)
+        print(f"{case}, none: max |diag - the matrix's diag| / max |diag| = {err:.2e}")
+        assert err < 1e-14
 
 
 def test_assembled_matrix_without_reaching_petscs_arrays(monkeypatch):
@@ -258,10 +270,13 @@ OPERATOR_SCRIPT = textwrap.dedent("""
     init_petsc([])
     from test_viscosity import assembled_operator_error
     for case in ("2d", "3d"):
-        for matrix in ("sbaij", "aij"):
+        for matrix in ("sbaij", "aij", "none"):
             err, asym = assembled_operator_error(case, matrix)
             print(case, matrix, err, asym)
             assert err < 1e-14 and asym < 1e-14, (case, matrix, err, asym)
+        err = assembled_operator_error(case, "none", diagonal=True)
+        print(case, "none diagonal", err)
+        assert err < 1e-14, (case, err)
 """)
 
 
@@ -281,7 +296,7 @@ RANKS_SCRIPT = textwrap.dedent("""
     from hybrid_mp.stack import init_petsc
     init_petsc([])
     from test_viscosity import bubble_case
-    g, vel, _, visc = bubble_case("implicit", 20.0, res=40, rtol=1e-12)
+    g, vel, _, visc = bubble_case("implicit", 20.0, res=40, rtol=1e-12, matrix=sys.argv[2])
     out = []
     for d, c in enumerate(vel.components):
         full = np.zeros(g.faces[d].global_shape[::-1])
@@ -294,14 +309,15 @@ RANKS_SCRIPT = textwrap.dedent("""
 
 
 @pytest.mark.mpi
-def test_implicit_step_agrees_on_1_2_and_3_ranks(mpi_script, tmp_path):
+@pytest.mark.parametrize("matrix", ["sbaij", "none"])
+def test_implicit_step_agrees_on_1_2_and_3_ranks(mpi_script, tmp_path, matrix):
     from conftest import ROOT
 
     run = mpi_script(RANKS_SCRIPT.format(tests=str(ROOT / "tests")))
     res = {}
     for n in (1, 2, 3):
         path = tmp_path / f"u{n}.npy"
-        print(n, run(nprocs=n, args=(path,)).strip())
+        print(n, run(nprocs=n, args=(path, matrix)).strip())
         res[n] = np.load(path)
     scale = np.abs(res[1]).max()
     for n in (2, 3):

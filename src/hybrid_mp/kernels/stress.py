@@ -2,10 +2,10 @@
 (the explicit step, the implicit step's right-hand side) and the rows of the implicit step's
 matrix R - dt S, assembled from the same stencil."""
 
-from hybrid_mp.kernels import inline, jit, kernel
+from hybrid_mp.kernels import inline, kernel
 
 
-@jit
+@kernel
 def add_viscous_stress(d, u, v, w, mu, inv_rho, out, i0, i1, j0, j1, k0, k1, dim, c):
     """out[f] += c * inv_rho[f] * (div (mu (grad u + grad u^T)))_d on faces f of component d.
 
@@ -15,33 +15,124 @@ def add_viscous_stress(d, u, v, w, mu, inv_rho, out, i0, i1, j0, j1, k0, k1, dim
     The normal stress 2 mu du_d/dx_d sits at cell centres, the shear mu (du_d/dx_a + du_a/dx_d)
     on the edges between, with mu there the mean of the four cells around the edge.
     """
-    comps = (u, v, w)
-    U = comps[d]
-    dx, dy, dz = (1, 0, 0) if d == 0 else ((0, 1, 0) if d == 1 else (0, 0, 1))
+    U, A, B, dx, dy, dz, ax, ay, az, bx, by, bz = _axes(d, u, v, w)
     for k in range(k0, k1):
         for j in range(j0, j1):
             for i in range(i0, i1):
-                uc = U[k, j, i]
-                s = 2.0 * (mu[k, j, i] * (U[k + dz, j + dy, i + dx] - uc)
-                           - mu[k - dz, j - dy, i - dx] * (uc - U[k - dz, j - dy, i - dx]))
-                for a in range(dim):
-                    if a == d:
-                        continue
-                    A = comps[a]
-                    ax, ay, az = (1, 0, 0) if a == 0 else ((0, 1, 0) if a == 1 else (0, 0, 1))
-                    mu_lo = 0.25 * (mu[k, j, i] + mu[k - dz, j - dy, i - dx]
-                                    + mu[k - az, j - ay, i - ax]
-                                    + mu[k - az - dz, j - ay - dy, i - ax - dx])
-                    tau_lo = mu_lo * ((uc - U[k - az, j - ay, i - ax])
-                                      + (A[k, j, i] - A[k - dz, j - dy, i - dx]))
-                    mu_hi = 0.25 * (mu[k + az, j + ay, i + ax]
-                                    + mu[k + az - dz, j + ay - dy, i + ax - dx]
-                                    + mu[k, j, i] + mu[k - dz, j - dy, i - dx])
-                    tau_hi = mu_hi * ((U[k + az, j + ay, i + ax] - uc)
-                                      + (A[k + az, j + ay, i + ax]
-                                         - A[k + az - dz, j + ay - dy, i + ax - dx]))
-                    s += tau_hi - tau_lo
-                out[k, j, i] += c * inv_rho[k, j, i] * s
+                m0, mm = mu[k, j, i], mu[k - dz, j - dy, i - dx]
+                lo_a, hi_a = _edge_mu(mu, k, j, i, dx, dy, dz, ax, ay, az, m0, mm)
+                lo_b = hi_b = 0.0
+                if dim == 3:
+                    lo_b, hi_b = _edge_mu(mu, k, j, i, dx, dy, dz, bx, by, bz, m0, mm)
+                out[k, j, i] += c * inv_rho[k, j, i] * _stress(
+                    U, A, B, k, j, i, dx, dy, dz, ax, ay, az, bx, by, bz, m0, mm, lo_a, hi_a,
+                    lo_b, hi_b, dim)
+
+
+@inline
+def _edge_mu(mu, k, j, i, dx, dy, dz, ax, ay, az, m0, mm):
+    """mu on the edges below and above face (k, j, i) of component d along axis a: the mean
+    of the four cells around each (m0, mm: the cells above and below the face)."""
+    lo = 0.25 * (m0 + mm + mu[k - az, j - ay, i - ax] + mu[k - az - dz, j - ay - dy, i - ax - dx])
+    hi = 0.25 * (mu[k + az, j + ay, i + ax] + mu[k + az - dz, j + ay - dy, i + ax - dx] + m0 + mm)
+    return lo, hi
+
+
+@kernel
+def edge_viscosity(mu, e, out):
+    """out = mu on the edges along axis e (the z axis in 2D), each the mean of its four
+    cells: out[k, j, i] is the edge at the lower corner of cell (k, j, i) between the other
+    two axes p < q, from cells (k, j, i), -p, -q, -p-q (the first layer is left alone). What
+    `_edge_mu` computes per face, once per cell (`stress_product`)."""
+    px, py, pz = (0, 1, 0) if e == 0 else (1, 0, 0)
+    qx, qy, qz = (0, 1, 0) if e == 2 else (0, 0, 1)
+    nk, nj, ni = mu.shape
+    for k in range(pz + qz, nk):
+        for j in range(py + qy, nj):
+            for i in range(px + qx, ni):
+                out[k, j, i] = 0.25 * (mu[k, j, i] + mu[k - pz, j - py, i - px]
+                                       + mu[k - qz, j - qy, i - qx]
+                                       + mu[k - pz - qz, j - py - qy, i - px - qx])
+
+
+@inline
+def _axes(d, u, v, w):
+    """Component d's array U, the other two A, B (ascending axes; in 2D B is unused) and the
+    unit offsets (x, y, z) of d, A's axis and B's: chosen once, outside the loops (indexing a
+    tuple of arrays by a run-time axis inside them made the kernel ~4x slower)."""
+    if d == 0:
+        return u, v, w, 1, 0, 0, 0, 1, 0, 0, 0, 1
+    if d == 1:
+        return v, u, w, 0, 1, 0, 1, 0, 0, 0, 0, 1
+    return w, u, v, 0, 0, 1, 1, 0, 0, 0, 1, 0
+
+
+@inline
+def _shear(U, A, k, j, i, dx, dy, dz, ax, ay, az, uc, mu_lo, mu_hi):
+    """tau_hi - tau_lo: the shear stresses mu (du_d/dx_a + du_a/dx_d) on the edges above and
+    below face (k, j, i) along axis a, whose viscosities are mu_hi and mu_lo."""
+    tau_lo = mu_lo * ((uc - U[k - az, j - ay, i - ax]) + (A[k, j, i] - A[k - dz, j - dy, i - dx]))
+    tau_hi = mu_hi * ((U[k + az, j + ay, i + ax] - uc)
+                      + (A[k + az, j + ay, i + ax] - A[k + az - dz, j + ay - dy, i + ax - dx]))
+    return tau_hi - tau_lo
+
+
+@inline
+def _stress(U, A, B, k, j, i, dx, dy, dz, ax, ay, az, bx, by, bz, m0, mm, lo_a, hi_a, lo_b,
+            hi_b, dim):
+    """(div (mu (grad u + grad u^T)))_d times h^2 at face (k, j, i) of component d (`_axes`):
+    m0, mm the viscosities of the cells above and below it, lo / hi those of the edges along
+    the other axes a and b (`_edge_mu`)."""
+    uc = U[k, j, i]
+    s = 2.0 * (m0 * (U[k + dz, j + dy, i + dx] - uc) - mm * (uc - U[k - dz, j - dy, i - dx]))
+    s += _shear(U, A, k, j, i, dx, dy, dz, ax, ay, az, uc, lo_a, hi_a)
+    if dim == 3:
+        s += _shear(U, B, k, j, i, dx, dy, dz, bx, by, bz, uc, lo_b, hi_b)
+    return s
+
+
+@kernel
+def gather_codes(codes, x, ghosts, out, box):
+    """out[p] = x's value at the point whose local code is codes[p] (see `stress_product`),
+    on the points of box = (i0, i1, j0, j1, k0, k1); 0 where the code is 0."""
+    n = x.size
+    i0, i1, j0, j1, k0, k1 = box
+    for k in range(k0, k1):
+        for j in range(j0, j1):
+            for i in range(i0, i1):
+                code = codes[k, j, i]
+                if code == 0:
+                    out[k, j, i] = 0.0
+                    continue
+                at = abs(code) - 1
+                val = x[at] if at < n else ghosts[at - n]
+                out[k, j, i] = val if code > 0 else -val
+
+
+@kernel
+def stress_product(d, u, v, w, x, mu, ea, eb, inv_rho, own, rest, dim, c, y):
+    """y = (R - c S) x on the owned faces of component d, R = diag(rho): the implicit step's
+    operator without its matrix. u, v, w: ghosted arrays of x with the fixed faces (walls,
+    inflow planes) at zero and every ghost refreshed, made by `gather_codes` from local codes
+    +-(index + 1) into [x's local part, its ghost values from other ranks] (a wall mirror's
+    sign included); ea, eb: `edge_viscosity` of the edges along the axes other than d and a,
+    d and b (`_axes`; eb unused in 2D); x, y: (z, y, x) blocks of the owned faces of
+    component d in the local vectors; own / rest: the owned and the interior bounds (i0, i1,
+    j0, j1, k0, k1). A fixed face's row is rho x."""
+    U, A, B, dx, dy, dz, ax, ay, az, bx, by, bz = _axes(d, u, v, w)
+    oi0, oi1, oj0, oj1, ok0, ok1 = own
+    i0, i1, j0, j1, k0, k1 = rest
+    for k in range(ok0, ok1):
+        for j in range(oj0, oj1):
+            for i in range(oi0, oi1):
+                xa = x[k - ok0, j - oj0, i - oi0]
+                val = (1.0 / inv_rho[k, j, i]) * xa  # rho x, as the matrix's rows
+                if i0 <= i < i1 and j0 <= j < j1 and k0 <= k < k1:
+                    val -= c * _stress(
+                        U, A, B, k, j, i, dx, dy, dz, ax, ay, az, bx, by, bz, mu[k, j, i],
+                        mu[k - dz, j - dy, i - dx], ea[k, j, i], ea[k + az, j + ay, i + ax],
+                        eb[k, j, i], eb[k + bz, j + by, i + bx], dim)
+                y[k - ok0, j - oj0, i - oi0] = val
 
 
 @inline
@@ -185,3 +276,49 @@ def stress_rows(d, eu, ev, ew, mu, inv_rho, own, rest, dim, c, row0, r0, pos, in
                 if pattern:
                     indptr[r] = p
     pos[0], pos[1], pos[2] = p, pd, po
+
+
+@kernel
+def stress_diagonal(d, codes, mu, inv_rho, own, rest, dim, c, dg):
+    """The diagonal of R - c S (`stress_product`'s operator) on the owned faces of component
+    d, into their (z, y, x) block dg: rho - c times the centre's coefficient and those of the
+    neighbours along the stencil whose code is this face's own (+-: a wall mirror of the face
+    itself), as `stress_rows` merges them. codes: component d's ghosted local codes."""
+    oi0, oi1, oj0, oj1, ok0, ok1 = own
+    i0, i1, j0, j1, k0, k1 = rest
+    _, _, _, dx, dy, dz, ax, ay, az, bx, by, bz = _axes(d, mu, mu, mu)
+    for k in range(ok0, ok1):
+        for j in range(oj0, oj1):
+            for i in range(oi0, oi1):
+                rho = 1.0 / inv_rho[k, j, i]
+                if not (i0 <= i < i1 and j0 <= j < j1 and k0 <= k < k1):
+                    dg[k - ok0, j - oj0, i - oi0] = rho
+                    continue
+                me = codes[k, j, i]
+                m0, mm = mu[k, j, i], mu[k - dz, j - dy, i - dx]
+                coef = -2.0 * (m0 + mm)
+                coef += _self(me, codes[k - dz, j - dy, i - dx], 2.0 * mm)
+                coef += _self(me, codes[k + dz, j + dy, i + dx], 2.0 * m0)
+                coef += _self_shear(codes, mu, k, j, i, dx, dy, dz, ax, ay, az, me, m0, mm)
+                if dim == 3:
+                    coef += _self_shear(codes, mu, k, j, i, dx, dy, dz, bx, by, bz, me, m0, mm)
+                dg[k - ok0, j - oj0, i - oi0] = rho - c * coef
+
+
+@inline
+def _self_shear(codes, mu, k, j, i, dx, dy, dz, ax, ay, az, me, m0, mm):
+    """The shear terms along axis a of the diagonal (`stress_diagonal`): minus the two edge
+    viscosities, plus the neighbours' that are this face or its mirror."""
+    mu_lo = 0.25 * (m0 + mm + mu[k - az, j - ay, i - ax]
+                    + mu[k - az - dz, j - ay - dy, i - ax - dx])
+    mu_hi = 0.25 * (mu[k + az, j + ay, i + ax] + mu[k + az - dz, j + ay - dy, i + ax - dx]
+                    + m0 + mm)
+    return (_self(me, codes[k - az, j - ay, i - ax], mu_lo)
+            + _self(me, codes[k + az, j + ay, i + ax], mu_hi) - (mu_lo + mu_hi))
+
+
+@inline
+def _self(me, code, coef):
+    """A neighbour's coefficient as it adds to the diagonal: +coef if it is this face, -coef
+    if it is this face's negated mirror, else 0."""
+    return coef if code == me else (-coef if code == -me else 0.0)
