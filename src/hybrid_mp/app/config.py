@@ -15,6 +15,7 @@ from hybrid_mp.app.registry import INITIAL_CONDITIONS, VELOCITY_FIELDS
 from hybrid_mp.core.advection import SCHEMES
 from hybrid_mp.core.grid import FACES
 from hybrid_mp.errors import UsageError
+from hybrid_mp.flow.pressure import PRECONDITIONERS as PRESSURE_PRECONDITIONERS
 from hybrid_mp.flow.surface_tension import METHODS as SURFACE_TENSION_METHODS
 from hybrid_mp.flow.viscosity import MATRICES as VISCOSITY_MATRICES
 from hybrid_mp.flow.viscosity import SCHEMES as VISCOSITY_SCHEMES
@@ -103,6 +104,16 @@ def base_schema():
                              "per step) is at most this, Basilisk's TOLERANCE test (0: off; the "
                              "solve then stops at rtol only; a warm start that meets it skips the "
                              "solve)", low=0.0),
+            "preconditioner": Param("boomeramg", "str", "preconditioner of the pressure's CG: "
+                                    "boomeramg (hypre's algebraic multigrid, a new hierarchy "
+                                    "each step) or gmg (a geometric multigrid V-cycle on the "
+                                    "grid's own cell-centred hierarchy: coarse levels halve "
+                                    "every axis while the sizes are even, trilinear "
+                                    "interpolation, Galerkin coarse operators, SOR smoothing; "
+                                    "flow/multigrid.py) or gmg-rediscretised (the same with "
+                                    "Basilisk's face-averaged coarse coefficients: cheaper "
+                                    "set-up, more iterations at 1000:1)",
+                                    choices=PRESSURE_PRECONDITIONERS),
             "amg_reuse": Param(0.0, "float", "keep the BoomerAMG hierarchy while a solve "
                                "needs at most this factor times the iterations of the last solve "
                                "on a fresh one, else rebuild it and continue (0: rebuild every "

@@ -84,6 +84,7 @@ class TwoPhaseFlow(Stage):
                                      amg_reuse=self.config["pressure"]["amg_reuse"],
                                      div_tol=self.config["pressure"]["div_tol"],
                                      max_div=self.config["pressure"]["max_div"],
+                                     preconditioner=self.config["pressure"]["preconditioner"],
                                      inflow=self._inflow_patch(g))
         state.fields["pressure"] = self.projection.pressure
         self.advector = Advector(g, self.config["advection"]["scheme"],

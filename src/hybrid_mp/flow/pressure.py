@@ -67,6 +67,7 @@ from hybrid_mp.core.grid import AXES
 from hybrid_mp.core.krylov import CONVERGED_ATOL, DIVERGED_ITS, MaxNormTest
 from hybrid_mp.core.profiling import log_event
 from hybrid_mp.errors import SolverError, UsageError
+from hybrid_mp.flow.multigrid import Hierarchy
 from hybrid_mp.kernels import pressure as kp
 from hybrid_mp.stack import petsc
 
@@ -88,6 +89,17 @@ TUNED_OPTIONS = {
 }
 SOLVER_OPTIONS = {"ksp_type": "cg", "ksp_norm_type": "unpreconditioned", "pc_type": "hypre",
                   "pc_hypre_type": "boomeramg"}
+# The geometric multigrid's V-cycle (flow/multigrid.py), like the tuned BoomerAMG: one forward
+# SOR sweep down and one backward sweep up on each level (a symmetric V-cycle at half the cost
+# of symmetric SOR both ways), a direct solve on the coarsest grid.
+GMG_OPTIONS = {"ksp_type": "cg", "ksp_norm_type": "unpreconditioned", "pc_type": "mg",
+               "pc_mg_distinct_smoothup": "1",
+               "mg_levels_ksp_type": "richardson", "mg_levels_ksp_max_it": "1",
+               "mg_levels_pc_type": "sor", "mg_levels_pc_sor_local_forward": "1",
+               "mg_levels_up_ksp_type": "richardson", "mg_levels_up_ksp_max_it": "1",
+               "mg_levels_up_pc_type": "sor", "mg_levels_up_pc_sor_local_backward": "1"}
+PRECONDITIONERS = ("boomeramg", "gmg", "gmg-rediscretised")
+_DEFAULTS_SET = {}  # option name -> the value a Projection put there (not the user's)
 
 
 def face_names(dim):
@@ -121,9 +133,17 @@ class Projection:
     """Variable-density pressure projection on `grid` with the given `boundary` dict."""
 
     def __init__(self, grid, boundary=None, prefix="pressure_", rtol=1e-8, tuned=True,
-                 inflow=None, amg_reuse=0.0, div_tol=0.0, max_div=0.0):
+                 inflow=None, amg_reuse=0.0, div_tol=0.0, max_div=0.0,
+                 preconditioner="boomeramg"):
         PETSc = petsc()
         self.grid, self.prefix, self.rtol = grid, prefix, float(rtol)
+        if preconditioner not in PRECONDITIONERS:
+            raise UsageError(f"pressure preconditioner = {preconditioner!r}; allowed: "
+                             f"{', '.join(PRECONDITIONERS)}")
+        self.preconditioner = preconditioner
+        if amg_reuse and preconditioner != "boomeramg":
+            raise UsageError(f"amg_reuse = {amg_reuse!r} keeps a BoomerAMG hierarchy; the "
+                             f"{preconditioner} preconditioner takes amg_reuse = 0")
         # The residual is -(h^2 / dt) div u_new on each cell: an absolute tolerance on it is
         # a bound on the divergence the projection leaves (see _divergence_atol).
         if not div_tol >= 0:
@@ -168,10 +188,21 @@ class Projection:
         self.ksp = ksp = PETSc.KSP().create(comm=grid.comm)
         ksp.setOptionsPrefix(prefix)
         opts = PETSc.Options()
-        defaults = dict(SOLVER_OPTIONS, **(TUNED_OPTIONS if tuned else {}))
+        if preconditioner == "boomeramg":
+            defaults = dict(SOLVER_OPTIONS, **(TUNED_OPTIONS if tuned else {}))
+            self.mg = None
+        else:
+            defaults = GMG_OPTIONS
+            self.mg = Hierarchy(grid, self._lo_kind, self._hi_kind,
+                                coarse="rediscretised" if preconditioner == "gmg-rediscretised"
+                                else "galerkin")
+            self.mg.attach(ksp.getPC())
         for key, value in defaults.items():
-            if not opts.hasName(prefix + key):
-                opts.setValue(prefix + key, value)
+            name = prefix + key
+            # a value another Projection put there is a default, not the user's choice
+            if not opts.hasName(name) or _DEFAULTS_SET.get(name) == opts.getString(name):
+                opts.setValue(name, value)
+                _DEFAULTS_SET[name] = value
         ksp.setOperators(self.A)
         ksp.setTolerances(rtol=self.rtol)
         ksp.setInitialGuessNonzero(True)
@@ -475,6 +506,8 @@ class Projection:
         pc.setReusePreconditioner(reuse)
         ksp.setTolerances(max_it=limit)
         t = time.perf_counter()
+        if self.mg is not None and pc.getType() == "mg":
+            self.mg.update(self.A, pc, self.nullspace)
         ksp.setUp()
         # KSPSetUp only sets the PC up on the first call; later calls would rebuild the AMG
         # hierarchy lazily inside KSPSolve (PCApply sees the new matrix values). Do it here
