@@ -16,15 +16,19 @@ Interpolation P (fine <- coarse): cell-centred (bi/tri)linear, per axis 3/4 of t
 wrapped cell. Restriction is P^T (PCMG's default), so the V-cycle with the same symmetric smoother
 down and up is symmetric, as CG needs.
 
-Coarse operators, "rediscretised" (Basilisk's way, poisson.h + multigrid-common.h: coarse face
-coefficients the average of the fine faces covering them, the same 5/7-point operator): with
-the constant interpolation P0 (a fine cell takes its parent's value), P0^T A P0 is the 5/7-point
-operator whose coarse face conductance is the sum of the 2^(dim-1) fine ones on it, Dirichlet
-faces included; 0.5 P0^T A P0 is then the pressure's own assembly of the averaged coefficients
-times 2^(dim-2), the factor that makes it the Galerkin operator P^T A P for smooth p (P^T sums
-2^dim fine cells of h^2 scale h^2 / 4 each). One sparse triple product per level and step, a
-5/7-point result. "galerkin": P^T A P with the linear P (denser: 9 / 27 points a row and more
-on later levels).
+Coarse operators, "galerkin" (the default): P^T A P with the linear P, one sparse triple
+product per level and step (PETSc keeps the symbolic product, so a step redoes only the
+numeric one); 27 points a row on the first coarse level in 3D (9 in 2D), up to 125 below. It is
+the coarse operator that makes the coarse correction the best one in the A-norm, 1000:1 jumps
+included: 13 CG iterations at 32^2 to 512^2 on a 1000:1 bubble.
+"rediscretised" (Basilisk's way, poisson.h + multigrid-common.h: coarse face coefficients the
+average of the fine faces covering them, the same 5/7-point operator): with the constant
+interpolation P0 (a fine cell takes its parent's value), P0^T A P0 is the 5/7-point operator
+whose coarse face conductance is the sum of the 2^(dim-1) fine ones on it, Dirichlet faces
+included; 0.5 P0^T A P0 is then the pressure's own assembly of the averaged coefficients times
+2^(dim-2), the factor that makes it P^T A P for smooth p (P^T sums 2^dim fine cells of h^2
+scale h^2 / 4 each). Cheaper, but an average across a 1000:1 interface is a poor coarse
+operator there: 32 to 71 iterations from 32^2 to 512^2 (7 at any h with one density).
 """
 
 import numpy as np

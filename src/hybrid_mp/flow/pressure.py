@@ -33,7 +33,10 @@ call computes the values with numpy and inserts them in one `setValuesLocalRCV` 
 `zeroEntries()`. MAT_NEW_NONZERO_LOCATION_ERR is switched on after the first assembly, so a
 change of structure is an error instead of a silent reallocation.
 
-Solver: KSP CG with PCHYPRE BoomerAMG, options prefix `prefix` (default "pressure_"). Tuned
+Solver: KSP CG with PCHYPRE BoomerAMG (preconditioner="boomeramg"), or with a geometric
+multigrid V-cycle on the grid's own hierarchy (preconditioner="gmg", PETSc PCMG; levels,
+interpolation and coarse operators in flow/multigrid.py, the V-cycle's options GMG_OPTIONS,
+which -pressure_mg_levels_... options override), options prefix `prefix` (default "pressure_"). Tuned
 BoomerAMG settings (HMIS coarsening, ext+i interpolation, strong threshold 0.5, P_max 4,
 agg_nl 1, forward/backward hybrid Gauss-Seidel down/up) are put into the options database
 only where the user did not set that option, so `-pressure_pc_hypre_boomeramg_coarsen_type
