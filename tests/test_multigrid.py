@@ -96,7 +96,7 @@ def test_bad_preconditioner_and_amg_reuse_with_gmg_are_usage_errors():
 
 
 def test_levels_stop_at_an_odd_size():
-    g = Grid((1.0, 2.0), 40)  # Hysing's 1/40: 40 x 80 -> 20 x 40 -> 10 x 20 -> 5 x 10
+    g = Grid((1.0, 2.0), 80)  # Hysing's 1/40: 40 x 80 -> 20 x 40 -> 10 x 20 -> 5 x 10
     mg = Projection(g, {}, prefix="mg_lv_", preconditioner="gmg").mg
     assert [lev.n[:2] for lev in mg.levels] == [(40, 80), (20, 40), (10, 20), (5, 10)]
 
