@@ -28,7 +28,7 @@ whose coarse face conductance is the sum of the 2^(dim-1) fine ones on it, Diric
 included; 0.5 P0^T A P0 is then the pressure's own assembly of the averaged coefficients times
 2^(dim-2), the factor that makes it P^T A P for smooth p (P^T sums 2^dim fine cells of h^2
 scale h^2 / 4 each). Cheaper, but an average across a 1000:1 interface is a poor coarse
-operator there: 32 to 71 iterations from 32^2 to 512^2 (7 at any h with one density).
+operator there: 32 to 71 iterations from 32^2 to 512^2 (with one density 7 at any h).
 """
 
 import numpy as np
