@@ -100,7 +100,12 @@ GMG_OPTIONS = {"ksp_type": "cg", "ksp_norm_type": "unpreconditioned", "pc_type":
                "mg_levels_ksp_type": "richardson", "mg_levels_ksp_max_it": "1",
                "mg_levels_pc_type": "sor", "mg_levels_pc_sor_local_forward": "1",
                "mg_levels_up_ksp_type": "richardson", "mg_levels_up_ksp_max_it": "1",
-               "mg_levels_up_pc_type": "sor", "mg_levels_up_pc_sor_local_backward": "1"}
+               "mg_levels_up_pc_type": "sor", "mg_levels_up_pc_sor_local_backward": "1",
+               # a closed box's coarsest operator is singular (constants): where LU meets a
+               # zero pivot it shifts it instead of failing the run (serial LU and the
+               # redundant LU of more ranks)
+               "mg_coarse_pc_factor_shift_type": "nonzero",
+               "mg_coarse_redundant_pc_factor_shift_type": "nonzero"}
 PRECONDITIONERS = ("boomeramg", "gmg", "gmg-rediscretised")
 _DEFAULTS_SET = {}  # option name -> the value a Projection put there (not the user's)
 
