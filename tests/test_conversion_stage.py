@@ -404,7 +404,8 @@ def test_with_conversion_off_the_bubble_stage_never_writes_phi(tmp_path):
     from hybrid_mp import api
 
     for enabled in (False, True):
-        config = api.scene("pour", _parsed([*CLUSTER, f"conversion.enabled={str(enabled).lower()}"]))
+        config = api.scene("pour", _parsed([*CLUSTER, f"conversion.enabled={str(enabled).lower()}",
+                                            "conversion.hold=true"]))
         with api.Run(config, tmp_path / str(enabled)) as r:
             sim, state = r.sim, r.state
             assert [s.name for s in sim.stages] == ["levelset", "bubbles", *(["conversion"] if enabled else []), "flow"]

@@ -313,12 +313,13 @@ def base_schema():
                                  "half-width, the smallest pocket the level set keeps; single "
                                  "bubbles, at most 2 bubbles.radius_max across, stay SPH)",
                                  low=1.0),
-            "hold": Param(True, "bool", "each search shifts the phi of every pocket that is "
+            "hold": Param(False, "bool", "each search shifts the phi of every pocket that is "
                           "what pockets of the last search became (not split, not joined to "
                           "the open air, not pinched off from it) by one constant until its air "
                           "is theirs after that search's conversions: the level set's own loss "
                           "of pockets a few cells across (some percent a step) does not enter "
-                          "the air budget (docs/conversion.md)"),
+                          "the air budget (docs/conversion.md). Off by default: a 2-rank pour "
+                          "with it hung (docs/validation.md)"),
             "to_bubbles": Param(2.0, "float", "a level-set air pocket inside the water whose "
                                 "equivalent diameter is below this many leaf cells becomes "
                                 "bubbles of the same air (smaller than to_levelset, so nothing "
