@@ -142,7 +142,7 @@ class Hierarchy:
         vals = np.take_along_axis(vals, order, axis=1).astype(PETSc.ScalarType)
         indptr = (np.arange(fine.local + 1) * k).astype(PETSc.IntType)
         P = PETSc.Mat().createAIJ(size=((fine.local, fine.size), (coarse.local, coarse.size)),
-                                  csr=(indptr, cols.ravel(), vals.ravel()), comm=PETSc.COMM_WORLD)
+                                  csr=(indptr, cols.ravel(), vals.ravel()), comm=self.comm)
         P.assemble()
         return P
 
