@@ -152,12 +152,23 @@ def mpirun(ranks, argv, timeout, src=None):
 def pour_checkpoint(size, t, cache, timeout):
     """A checkpoint of the pour at base `size`, one level, at time t (made once, 1 rank)."""
     path = os.path.join(cache, f"pour_{size}_L1_t{t:g}")
-    if not os.path.isdir(os.path.join(path, "checkpoints")):
+    if not reaches(path, t):
         argv = ["-m", "hybrid_mp", *SCENES["pour"], "--set", f"grid.resolution={size}",
                 "--t-end", str(t), "--frames", "1", "--output", path, "--overwrite",
                 "--quiet"]
         mpirun(1, argv, timeout)
     return path
+
+
+def reaches(run, t):
+    """Whether a run directory holds a checkpoint at time t (a run stopped early, by a
+    timeout, leaves one short of it and is made again)."""
+    from hybrid_mp.errors import UsageError
+
+    try:
+        return checkpoint_time(run) >= t - 1e-9
+    except UsageError:  # no run, or no checkpoint in it
+        return False
 
 
 def checkpoint_time(run):
