@@ -16,9 +16,10 @@ import os
 import subprocess
 import sys
 
-import numpy as np
-
 from hybrid_mp.validation import ADELSBERGER, HYSING
+
+# numpy is imported where used: the parent process only starts the variants' processes and
+# prints their rows (its start-up is part of the whole-process time the Basilisk comparison takes)
 
 
 def _heaviside(w):
@@ -44,6 +45,8 @@ def _half_width_probe(w):
 
 
 def _blend(hw, w, a, how):
+    import numpy as np
+
     if how == "harmonic":
         return 1.0 / (hw / w + (1.0 - hw) / a)
     if how == "sharp":
@@ -156,6 +159,8 @@ def windows(name, cells, extra, scene):
     (max - min) of the curve within +-FLAT of the sampled maximum, relative to u_max, and the
     curve's noise (relative to u_max) with the time it moves the maximum by (relative to the
     reference time), and how far below u_max the curve is at the reference time."""
+    import numpy as np
+
     from hybrid_mp.validation import parabola_extremum, read_diagnostics
 
     d = read_diagnostics(_outdir(name, cells, extra, scene))
@@ -182,6 +187,8 @@ def windows(name, cells, extra, scene):
 
 
 def run_one(name, cells, extra, scene):
+    import numpy as np
+
     from hybrid_mp.stack import init_petsc
 
     init_petsc([])

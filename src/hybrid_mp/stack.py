@@ -52,10 +52,31 @@ def init_petsc(petsc_args=()):
                 "petsc4py is not importable: run 'make setup' (Debian) or load your site's "
                 "petsc4py before installing hybrid_mp (see README, 'Existing HPC environment')"
             ) from None
-    petsc4py.init([sys.argv[0], *petsc_args])
-    from petsc4py import PETSc
-
+    added = _singleton_mca()
+    try:
+        petsc4py.init([sys.argv[0], *petsc_args])
+        from petsc4py import PETSc  # MPI_Init, unless mpi4py did it
+    finally:
+        for key in added:  # our own MPI start only: not a child's mpirun
+            del os.environ[key]
     return PETSc
+
+
+# A process started without a launcher is an MPI singleton. Open MPI 4.1 then starts an orted
+# for it and initialises the Omni-Path library (psm2: a timing loop on every core) before it
+# falls back to shared memory: 0.4-0.7 s of every 1-rank run here (docs/performance.md,
+# session 9), of no use to one process alone (it spawns no processes and sends no messages).
+_SINGLETON_MCA = {"OMPI_MCA_ess_singleton_isolated": "1", "OMPI_MCA_pml": "ob1"}
+_LAUNCHER_VARS = ("OMPI_COMM_WORLD_RANK", "PMI_RANK", "PMIX_RANK", "SLURM_PROCID")
+
+
+def _singleton_mca():
+    """Set the singleton's Open MPI choices the user has not set; return the keys set."""
+    if any(v in os.environ for v in _LAUNCHER_VARS):
+        return []
+    added = [k for k in _SINGLETON_MCA if k not in os.environ]
+    os.environ.update({k: _SINGLETON_MCA[k] for k in added})
+    return added
 
 
 def petsc():

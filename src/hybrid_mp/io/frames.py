@@ -418,11 +418,12 @@ class FrameWriter:
             out.extend(frames[f][1] for f in sorted(frames))
             out.append("</Grid>")
         out += ["</Domain>", "</Xdmf>", ""]
+        # No fsync: a killed run's page cache still reaches the disk, and against a machine
+        # crash it would not help, the frame files it lists being written without one (it
+        # cost 4-12 ms a frame here, 30 a Hysing run: docs/performance.md, session 9).
         tmp = self.index_path.with_name(self.index_path.name + ".tmp")
         with open(tmp, "w") as fh:
             fh.write("\n".join(out))
-            fh.flush()
-            os.fsync(fh.fileno())
         os.replace(tmp, self.index_path)
 
     def _load_index(self):

@@ -20,7 +20,9 @@ import sys
 import time
 
 from hybrid_mp.stack import init_petsc, world_rank
-from hybrid_mp.validation import plots
+
+# numpy and validation.plots are imported where used: what only reads the references below
+# (scripts/hysing_ingredients.py's parent process) starts in 0.02 s, not 0.15
 
 
 # KEY=VALUE changes the command line's --set adds to every run of the case (after its own)
@@ -62,6 +64,7 @@ def kinematic(quick=False, plot=None):
             print(f"| {scene} | {res} | {scheme} | {steps} | {max(ratio, 0.0):.4f} | "
                   f"{100 * (1 - max(ratio, 0.0)):.2f}% | {ref} | {wall:.1f} |")
         if plot:
+            from hybrid_mp.validation import plots
             plots.zalesak({k: first_and_last_frames(v) for k, v in turns.items()},
                           os.path.join(plot, "zalesak_plain.png"))
         sys.stdout.flush()
@@ -217,6 +220,7 @@ def hysing(quick=False, plot=None):
     if rows:
         _table(rows, ["case", "h", "figure", "hybrid_mp", "reference", "difference", "wall s"])
         if plot:
+            from hybrid_mp.validation import plots
             plots.hysing(curves, {c: HYSING[c] for c, _ in runs}, os.path.join(plot, "hysing.png"))
 
 
@@ -244,6 +248,7 @@ def hysing_convergence(quick=False, plot=None):
                 for key, label in keys],
                ["figure", "reference"] + [f"h = 1/{c}" for c in cells_list])
         if plot:
+            from hybrid_mp.validation import plots
             plots.hysing(curves, {1: ref}, os.path.join(plot, "hysing_convergence.png"))
 
 
@@ -276,6 +281,7 @@ def dam_break(quick=False, plot=None):
         _table(rows, ["scene", "T", "Z hybrid_mp", "Z Martin-Moyce", "difference"])
         print(f"({scene}: {sim.state.step} steps, {wall:.0f} s)")
         if plot:
+            from hybrid_mp.validation import plots
             plots.dam_break({f"{scene}, h = a/{round(a / sim.state.grid.h)}": (T, Z)},
                             MARTIN_MOYCE, os.path.join(plot, "dam_break.png"))
 
@@ -440,6 +446,7 @@ def pls(quick=False, plot=None):
               "< 1% and 10x below plain, deformation < 3%, coarser base within 1.5x of the "
               "uniform leaf grid")
         if plot:
+            from hybrid_mp.validation import plots
             plots.zalesak({k: first_and_last_frames(v) for k, v in turns.items()},
                           os.path.join(plot, "zalesak.png"))
         sys.stdout.flush()
@@ -499,6 +506,7 @@ def bubbles(quick=False, plot=None):
         _table(rows, ("drag law", "d mm", "steps", "rise m/s", "terminal m/s", "difference",
                       "wall s"))
         if plot:
+            from hybrid_mp.validation import plots
             import numpy as np
 
             d_curve = np.linspace(0.5, 6.0, 111)
@@ -699,6 +707,7 @@ def bubble_column(quick=False, plot=None):
           f"frames); one-way at 24 cells, plain level set")
     _table(column_rows(two, one, v_t, u_s, r), ("figure", "two-way", "one-way", "reference"))
     if plot:
+        from hybrid_mp.validation import plots
         plots.bubble_column({f"two-way {res}": runs["two-way"][2],
                              "one-way 24": runs["one-way"][2]}, t_from,
                             os.path.join(plot, "bubble_column.png"))
