@@ -295,8 +295,9 @@ class Field:
             for rule in pair:
                 if rule not in self.RULES:
                     raise ValueError(f"ghost rule {rule!r}; allowed: {', '.join(self.RULES)}")
+        if sides != getattr(self, "_bc", None):  # the advection's scratch fields are re-set
+            self._planes = {}  # to the same rule every step: keep their planes
         self._bc = sides
-        self._planes = {}
 
     def update_ghosts(self):
         self.version += 1

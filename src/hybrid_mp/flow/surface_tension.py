@@ -22,41 +22,17 @@ cancel it to solver precision when kappa is constant.
 
 import numpy as np
 
+from hybrid_mp.kernels import tension as _kernels
+
 METHODS = ("csf", "ghost-fluid")
 
 
 def curvature(phi, h):
     """kappa = div(grad phi / |grad phi|) at cells (central differences), on the ghosted block
-    less its outer layer (zero there); positive where the water is convex (a droplet)."""
-    a = phi.data
-    dim3 = a.shape[0] > 1
-    k = np.zeros_like(a)
-    c = (slice(1, -1) if dim3 else slice(None), slice(1, -1), slice(1, -1))
-
-    def sh(dz, dy, dx):
-        return a[(slice(1 + dz, a.shape[0] - 1 + dz) if dim3 else slice(None),
-                  slice(1 + dy, a.shape[1] - 1 + dy), slice(1 + dx, a.shape[2] - 1 + dx))]
-
-    p = a[c]
-    px = (sh(0, 0, 1) - sh(0, 0, -1)) / (2 * h)
-    py = (sh(0, 1, 0) - sh(0, -1, 0)) / (2 * h)
-    pxx = (sh(0, 0, 1) - 2 * p + sh(0, 0, -1)) / h**2
-    pyy = (sh(0, 1, 0) - 2 * p + sh(0, -1, 0)) / h**2
-    pxy = (sh(0, 1, 1) - sh(0, 1, -1) - sh(0, -1, 1) + sh(0, -1, -1)) / (4 * h**2)
-    if dim3:
-        pz = (sh(1, 0, 0) - sh(-1, 0, 0)) / (2 * h)
-        pzz = (sh(1, 0, 0) - 2 * p + sh(-1, 0, 0)) / h**2
-        pxz = (sh(1, 0, 1) - sh(1, 0, -1) - sh(-1, 0, 1) + sh(-1, 0, -1)) / (4 * h**2)
-        pyz = (sh(1, 1, 0) - sh(1, -1, 0) - sh(-1, 1, 0) + sh(-1, -1, 0)) / (4 * h**2)
-        num = (pxx * (py**2 + pz**2) + pyy * (px**2 + pz**2) + pzz * (px**2 + py**2)
-               - 2 * (px * py * pxy + px * pz * pxz + py * pz * pyz))
-        g2 = px**2 + py**2 + pz**2
-    else:
-        num = pxx * py**2 - 2 * px * py * pxy + pyy * px**2
-        g2 = px**2 + py**2
-    kappa = num / np.maximum(g2, 1e-12) ** 1.5
-    # A level set resolves no curvature radius below a cell: clamp what the stencil sees.
-    k[c] = np.clip(kappa, -1.0 / h, 1.0 / h)
+    less its outer layer (zero there); positive where the water is convex (a droplet). A level
+    set resolves no curvature radius below a cell: kappa is clamped to +-1/h."""
+    k = np.zeros_like(phi.data)
+    _kernels.curvature(phi.data, k, 2 * h, h**2, 4 * h**2, -1.0 / h, 1.0 / h)
     return k
 
 

@@ -5,6 +5,7 @@ import numpy as np
 
 from hybrid_mp.core.grid import pad_edge
 from hybrid_mp.errors import UsageError
+from hybrid_mp.kernels import phase as _kernels
 
 # Half-width of the smeared Heaviside, in cells of the grid phi lives on.
 HALF_WIDTH = 1.5
@@ -171,13 +172,14 @@ _KUHN = {
               (1, 1, 1))
              for p in ((0, 1, 2), (0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1, 0))),
 }
-_BOX_CORNERS = {dim: sorted({c for simplex in _KUHN[dim] for c in simplex}) for dim in _KUHN}
+_KUHN_ARRAY = {dim: np.array(_KUHN[dim], dtype=np.int64) for dim in _KUHN}  # for the kernel
 
 
 def _simplex_positive(s, dim):
     """Fraction of a simplex where the linear function with vertex values s (sorted along
     the last axis, dim + 1 of them) is > 0; exact, and free of cancellation (the middle case
-    of a tetrahedron in the closed form of its divided differences, every term >= 0)."""
+    of a tetrahedron in the closed form of its divided differences, every term >= 0). The
+    numpy form of kernels.phase's, which tests/test_bubble_metrics.py holds it to, bit for bit."""
     k = (s > 0).sum(axis=-1)
     with np.errstate(divide="ignore", invalid="ignore"):
         if dim == 2:
@@ -202,23 +204,11 @@ def dual_air_fraction(a, offset, own, dim):
     lower corner; the upper ones are ghosts): phi interpolated linearly on Kuhn's simplices
     of the box, each simplex's fraction exact. Second order in h for a smooth interface
     (the interface of the piecewise-linear interpolant is O(h^2) from phi's). `a`: ghosted
-    (z, y, x) array (ghost width >= 1); returns an owned-shape (z, y, x) array."""
+    (z, y, x) array (ghost width >= 1); returns an owned-shape (z, y, x) array. Boxes all in
+    air or all in water take 1 and 0 without the simplices (which give those exactly)."""
     ox, oy, oz = offset
     nx, ny, nz = own
-
-    def corner(c):
-        dx, dy, dz = c
-        return a[oz + dz:oz + dz + nz, oy + dy:oy + dy + ny, ox + dx:ox + dx + nx]
-
-    # only the boxes the interface crosses need the simplices (most boxes are all air, 1, or
-    # all water, 0, which the simplices give exactly): at 128^3 every step paid ~1.7 s for them
-    air = [corner(c) > 0 for c in _BOX_CORNERS[dim]]
-    all_air, all_water = np.logical_and.reduce(air), ~np.logical_or.reduce(air)
-    out = all_air.astype(float)
-    cut = np.nonzero(~all_air & ~all_water)
-    total = 0.0
-    for simplex in _KUHN[dim]:
-        s = np.sort(np.stack([corner(c)[cut] for c in simplex], axis=-1), axis=-1)
-        total = total + _simplex_positive(s, dim)
-    out[cut] = total / len(_KUHN[dim])
+    out = np.empty((nz, ny, nx))
+    _kernels.dual_air_fraction(a, ox, oy, oz, nx, ny, nz, _KUHN_ARRAY[dim], np.empty(dim + 1),
+                               out)
     return out

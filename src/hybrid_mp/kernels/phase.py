@@ -1,0 +1,67 @@
+"""Numba kernel of `phase.dual_air_fraction`: the dual cells' air fractions from Kuhn's
+simplices with `phase._simplex_positive`'s formulas in the same order (float pow for the
+cubes, as numpy's power, no FMA), so the same bits (tests/test_bubble_metrics.py); one pass
+instead of some 60 small array operations a call (the bubble probe, every step)."""
+
+from hybrid_mp.kernels import inline, kernel
+
+
+@kernel
+def dual_air_fraction(a, ox, oy, oz, nx, ny, nz, simplices, s, out):
+    """out[k, j, i]: the air fraction (a > 0) of the box with lower corner a[oz + k, oy + j,
+    ox + i]; simplices: (count, dim + 1, 3) corner offsets (dx, dy, dz); s: scratch (dim + 1,)."""
+    ns, nv = simplices.shape[0], simplices.shape[1]
+    for k in range(nz):
+        for j in range(ny):
+            for i in range(nx):
+                n_air = 0
+                for dz in range(nv - 2):  # the box's 2^dim corners (1 plane in 2D)
+                    for dy in range(2):
+                        for dx in range(2):
+                            if a[oz + k + dz, oy + j + dy, ox + i + dx] > 0:
+                                n_air += 1
+                if n_air == 4 * (nv - 2):
+                    out[k, j, i] = 1.0
+                    continue
+                if n_air == 0:
+                    out[k, j, i] = 0.0
+                    continue
+                total = 0.0
+                for q in range(ns):
+                    for v in range(nv):  # insertion sort of the simplex's values
+                        dx, dy, dz = simplices[q, v, 0], simplices[q, v, 1], simplices[q, v, 2]
+                        x = a[oz + k + dz, oy + j + dy, ox + i + dx]
+                        m = v
+                        while m > 0 and s[m - 1] > x:
+                            s[m] = s[m - 1]
+                            m -= 1
+                        s[m] = x
+                    total = total + _simplex_positive(s, nv - 1)
+                out[k, j, i] = total / ns
+
+
+@inline
+def _simplex_positive(s, dim):
+    pos = 0
+    for v in range(dim + 1):
+        if s[v] > 0:
+            pos += 1
+    if pos == dim + 1:
+        return 1.0
+    if dim == 2:
+        s0, s1, s2 = s[0], s[1], s[2]
+        if pos == 1:
+            return s2 * s2 / ((s2 - s0) * (s2 - s1))
+        if pos == 2:
+            return 1.0 - s0 * s0 / ((s1 - s0) * (s2 - s0))
+        return 0.0
+    s0, s1, s2, s3 = s[0], s[1], s[2], s[3]
+    if pos == 1:
+        return s3 ** 3.0 / ((s3 - s0) * (s3 - s1) * (s3 - s2))
+    if pos == 2:
+        a, b, c, d = -s0, -s1, s2, s3
+        return (c * c * d * d + (a + b) * c * d * (c + d) + a * b * (c * c + c * d + d * d)) \
+            / ((c + a) * (c + b) * (d + a) * (d + b))
+    if pos == 3:
+        return 1.0 - (-s0) ** 3.0 / ((s1 - s0) * (s2 - s0) * (s3 - s0))
+    return 0.0
