@@ -14,19 +14,18 @@ HALF_WIDTH = 1.5
 def heaviside_water(phi, h):
     """The smeared water indicator H(-phi) of half-width HALF_WIDTH h: 1 in water, 0 in air.
 
-    The formula (`_smeared`) is evaluated only on the cells of the smear, |phi| < HALF_WIDTH h
-    (and NaN); the others take its value at the clip, p = +-1, computed by the same numpy
-    operations, so the result is the formula's everywhere bit for bit (numpy's sin is applied
-    element by element) at the cost of a few comparisons for the cells away from the
-    interface, which are most of a level set's cells."""
+    The formula (`_smeared`, in kernels.phase with the same operations) is evaluated only on
+    the cells of the smear, |phi| < HALF_WIDTH h (and NaN); the others take its value at the
+    clip, p = +-1, computed by the same operations, so the result is the formula's everywhere
+    bit for bit at the cost of a comparison for the cells away from the interface, which are
+    most of a level set's cells."""
     phi = np.asarray(phi, dtype=float)
     if phi.ndim == 0:
         return _smeared(np.clip(phi / (HALF_WIDTH * h), -1.0, 1.0))
-    e = HALF_WIDTH * h
-    out = np.where(phi > 0.0, _AT_CLIP[1], _AT_CLIP[0])
-    band = ~(np.abs(phi) >= e)  # NaN included
-    out[band] = _smeared(np.clip(phi[band] / e, -1.0, 1.0))
-    return out
+    flat = np.ascontiguousarray(phi).reshape(-1)
+    out = np.empty(flat.shape)
+    _kernels.heaviside_water(flat, out, HALF_WIDTH * h, _AT_CLIP[0], _AT_CLIP[1])
+    return out.reshape(phi.shape)
 
 
 def _smeared(p):

@@ -1,7 +1,13 @@
-"""Numba kernel of `phase.dual_air_fraction`: the dual cells' air fractions from Kuhn's
-simplices with `phase._simplex_positive`'s formulas in the same order (float pow for the
-cubes, as numpy's power, no FMA), so the same bits (tests/test_bubble_metrics.py); one pass
-instead of some 60 small array operations a call (the bubble probe, every step)."""
+"""Numba kernels of `interface.phase`, each one pass instead of tens of small array operations
+a call, with the numpy forms' operations in the same order (no FMA; libm's pow and sin, which
+numpy's float64 power and sin call here: bit for bit on 2.1 million arguments, a one-off
+check), so the same bits:
+- `dual_air_fraction`: the dual cells' air fractions from Kuhn's simplices with
+  `phase._simplex_positive`'s formulas (tests/test_bubble_metrics.py holds them equal);
+- `heaviside_water`: the smeared Heaviside (`phase._smeared`).
+Both run every step on the whole block (the bubble probe, the flow's water fraction)."""
+
+import numpy as np
 
 from hybrid_mp.kernels import inline, kernel
 
@@ -65,3 +71,18 @@ def _simplex_positive(s, dim):
     if pos == 3:
         return 1.0 - (-s0) ** 3.0 / ((s1 - s0) * (s2 - s0) * (s3 - s0))
     return 0.0
+
+
+@kernel
+def heaviside_water(phi, out, e, water, air):
+    """out = the smeared H(-phi) of half-width e, element by element (flat arrays): within
+    |phi| < e (and NaN) 0.5 (1 - p - sin(pi p) / pi) with p = phi / e clipped to [-1, 1], as
+    `phase._smeared` computes it; elsewhere its values at the clip, `water` and `air`."""
+    for n in range(phi.size):
+        x = phi[n]
+        if not abs(x) >= e:
+            p = x / e
+            p = -1.0 if p < -1.0 else (1.0 if p > 1.0 else p)
+            out[n] = 0.5 * (1.0 - p - np.sin(np.pi * p) / np.pi)
+        else:
+            out[n] = air if x > 0.0 else water
