@@ -10,6 +10,7 @@ import numpy as np
 from mpi4py import MPI
 
 from hybrid_mp.interface.phase import HALF_WIDTH, dual_air_fraction, heaviside_water
+from hybrid_mp.kernels import phase as _kernels
 
 
 class BubbleMetrics:
@@ -84,50 +85,19 @@ def _dual_vertical_velocity(velocity, g):
 
 def contour_length(a, offset, own, h):
     """Length of the zero contour of the 2D array a[0] by marching squares on the quads whose
-    lower-left corner is an owned cell (each quad counted by one rank; ghosts give the rest)."""
+    lower-left corner is an owned cell (each quad counted by one rank; ghosts give the rest).
+    The segments come from a kernel (kernels.phase.contour_segments); the sums are numpy's
+    over the same arrays in the same order as the numpy form's, so the same bits."""
     ox, oy, _ = offset
     nx, ny, _ = own
-    q = a[0]
-    p00 = q[oy:oy + ny, ox:ox + nx]
-    p10 = q[oy:oy + ny, ox + 1:ox + nx + 1]
-    p01 = q[oy + 1:oy + ny + 1, ox:ox + nx]
-    p11 = q[oy + 1:oy + ny + 1, ox + 1:ox + nx + 1]
-    # only the quads with corners on both sides (the others hold no contour): the same values
-    # in the same order below, so the same sums, at the cost of the band instead of the block
-    s00, s10, s01, s11 = p00 > 0, p10 > 0, p01 > 0, p11 > 0
-    mixed = (s00 != s10) | (s10 != s11) | (s01 != s11) | (s00 != s01)
-    p00, p10, p01, p11 = p00[mixed], p10[mixed], p01[mixed], p11[mixed]
-
-    def cross(a0, a1):
-        """Fraction along the edge a0 -> a1 of its zero crossing, nan if none."""
-        hit = (a0 > 0) != (a1 > 0)
-        return np.where(hit, a0 / np.where(hit, a0 - a1, 1.0), np.nan)
-
-    # crossing points of the four edges in quad coordinates (units of h)
-    b = cross(p00, p10)  # bottom: (t, 0)
-    r = cross(p10, p11)  # right: (1, t)
-    t = cross(p01, p11)  # top: (t, 1)
-    lft = cross(p00, p01)  # left: (0, t)
-    pts = {"b": (b, 0 * b), "r": (1 + 0 * r, r), "t": (t, 1 + 0 * t), "l": (0 * lft, lft)}
-
-    def seg(e1, e2):
-        (x1, y1), (x2, y2) = pts[e1], pts[e2]
-        return np.nan_to_num(np.hypot(x1 - x2, y1 - y2))
-
-    n = sum(~np.isnan(e) for e in (b, r, t, lft))
-    two = n == 2
+    segs, saddle = np.empty((6, nx * ny)), np.empty(nx * ny)
+    m, m4 = _kernels.contour_segments(a[0], ox, oy, nx, ny, segs, saddle)
     total = 0.0
-    # with two crossings exactly one pair of edges has both: sum over all pairs, nan-masked
-    for e1, e2 in (("b", "r"), ("b", "t"), ("b", "l"), ("r", "t"), ("r", "l"), ("t", "l")):
-        total += seg(e1, e2)[two].sum()
-    saddle = n == 4
-    if saddle.any():
-        centre_air = (p00 + p10 + p01 + p11)[saddle] > 0
-        corner_air = p00[saddle] > 0
-        join = centre_air == corner_air  # the lower-left corner's region meets the centre
-        s1 = seg("b", "r")[saddle] + seg("t", "l")[saddle]
-        s2 = seg("b", "l")[saddle] + seg("t", "r")[saddle]
-        total += np.where(join, s1, s2).sum()
+    # with two crossings exactly one pair of edges has both: sum over all pairs, 0 elsewhere
+    for pair in segs[:, :m]:
+        total += pair.sum()
+    if m4:
+        total += saddle[:m4].sum()
     return total * h
 
 

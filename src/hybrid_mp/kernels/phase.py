@@ -4,8 +4,10 @@ numpy's float64 power and sin call here: bit for bit on 2.1 million arguments, a
 check), so the same bits:
 - `dual_air_fraction`: the dual cells' air fractions from Kuhn's simplices with
   `phase._simplex_positive`'s formulas (tests/test_bubble_metrics.py holds them equal);
-- `heaviside_water`: the smeared Heaviside (`phase._smeared`).
-Both run every step on the whole block (the bubble probe, the flow's water fraction)."""
+- `heaviside_water`: the smeared Heaviside (`phase._smeared`);
+- `contour_segments`: the 2D bubble probe's marching squares (`probes.contour_length`), libm's
+  hypot as numpy's; the sums stay numpy's, over the same arrays in the same order.
+Each runs every step on the whole block (the bubble probe, the flow's water fraction)."""
 
 import numpy as np
 
@@ -86,3 +88,52 @@ def heaviside_water(phi, out, e, water, air):
             out[n] = 0.5 * (1.0 - p - np.sin(np.pi * p) / np.pi)
         else:
             out[n] = air if x > 0.0 else water
+
+
+@inline
+def _cross(a0, a1):
+    """Fraction along the edge a0 -> a1 of its zero crossing, nan if none."""
+    if (a0 > 0) != (a1 > 0):
+        return a0 / (a0 - a1)
+    return np.nan
+
+
+@inline
+def _seg(x1, y1, x2, y2):
+    if np.isnan(x1) or np.isnan(y1) or np.isnan(x2) or np.isnan(y2):
+        return 0.0  # np.nan_to_num of the nan hypot
+    return np.hypot(x1 - x2, y1 - y2)
+
+
+@kernel
+def contour_segments(q, ox, oy, nx, ny, segs, saddle):
+    """Marching squares on the quads whose lower-left corner is q[oy + j, ox + i] (row by
+    row): for each quad with two edge crossings, in order, its segment's length under each
+    edge pair (b r, b t, b l, r t, r l, t l; 0 for the pairs that do not both cross) into
+    segs[:, m]; for each saddle (four crossings) the length of its two segments into
+    saddle[m4]. Returns (m, m4). `probes.contour_length` sums them as it summed its arrays."""
+    m = 0
+    m4 = 0
+    for j in range(ny):
+        for i in range(nx):
+            p00, p10 = q[oy + j, ox + i], q[oy + j, ox + i + 1]
+            p01, p11 = q[oy + j + 1, ox + i], q[oy + j + 1, ox + i + 1]
+            b, r, t, lft = _cross(p00, p10), _cross(p10, p11), _cross(p01, p11), _cross(p00, p01)
+            n = (not np.isnan(b)) + (not np.isnan(r)) + (not np.isnan(t)) + (not np.isnan(lft))
+            if n != 2 and n != 4:
+                continue
+            # crossing points of the four edges in quad coordinates (units of h)
+            bx, by, rx, ry = b, 0 * b, 1 + 0 * r, r
+            tx, ty, lx, ly = t, 1 + 0 * t, 0 * lft, lft
+            br, tl = _seg(bx, by, rx, ry), _seg(tx, ty, lx, ly)
+            bl, tr = _seg(bx, by, lx, ly), _seg(rx, ry, tx, ty)
+            if n == 2:
+                segs[0, m], segs[1, m], segs[2, m] = br, _seg(bx, by, tx, ty), bl
+                segs[3, m], segs[4, m], segs[5, m] = tr, _seg(rx, ry, lx, ly), tl
+                m += 1
+            else:
+                # the lower-left corner's region meets the centre: b-r and t-l, else b-l, t-r
+                join = (p00 + p10 + p01 + p11 > 0) == (p00 > 0)
+                saddle[m4] = br + tl if join else bl + tr
+                m4 += 1
+    return m, m4
