@@ -1,6 +1,7 @@
 """The conversion stage (conversion/stage.py) in real runs: a cluster that straddles the rank
 boundaries converts once, the same on 1, 2 and 3 ranks, keeping its air within 1% and the
-momentum exactly; a pocket turned into bubbles and back keeps its air within 2%; with the
+momentum exactly; a pocket turned into bubbles and back keeps its air within 2%; the hold of a
+pocket on one rank is the same on every rank (the 2-rank hang of session 8); with the
 conversion off the bubble stage never writes phi; bad keys; a restart across a conversion."""
 
 import json
@@ -136,10 +137,57 @@ def pocket_round_trip(out):
     return rec
 
 
+def held_pocket(out):
+    """Collective: the hold of one pocket that lies inside one rank's block: a pocket of radius
+    1.2 cells (2.4 cells across, above to_bubbles = 2: it stays a pocket) written into the pool
+    at x = z = 0.06, in the first rank's block on 2 and 3 ranks, searched (the hold's target),
+    eroded by 0.1 h on its cells, searched again with conversion.hold. Every rank's figures
+    after each search, the air the erosion took, the pocket cells each rank owns."""
+    from hybrid_mp import api
+    from hybrid_mp.conversion.transfer import air_volume
+
+    config = api.scene("pour", _parsed(["inflow.face=none", "grid.resolution=16",
+                                        "initial.depth=0.25", "conversion.hold=true"]))
+    run_ = api.Run(config, out)
+    state = run_.state
+    comm, iface = state.grid.comm, state.interface
+    conv = next(s for s in run_.sim.stages if s.name == "conversion")
+    phi, leaf = iface.phi_leaf, iface.leaf
+    start = np.array(leaf.cells.own_start)
+
+    def air():
+        return comm.allreduce(air_volume(phi.owned, leaf.h, leaf.dim))
+
+    def write(new):
+        changed = new != phi.owned
+        iface.set_phi(np.argwhere(changed)[:, ::-1] + start, new[changed])
+
+    X, Y, Z = leaf.coordinates(leaf.cells, ghosted=False)
+    d = np.sqrt((X - 0.06) ** 2 + (Y - 0.1) ** 2 + (Z - 0.06) ** 2)  # 6 cells deep
+    write(np.maximum(phi.owned, 1.2 * leaf.h - d))
+    conv.step(state, 1e-4)  # the first search: what the hold keeps
+    rec = {"first": comm.allgather(conv.figures())}
+    inside = conv._pockets().labels >= 0  # the pocket's cells, its smeared band included
+    rec["cells"] = comm.allgather(int(inside.sum()))
+    before = air()
+    write(np.where(inside, phi.owned - 0.1 * leaf.h, phi.owned))
+    rec["eroded"] = before - air()
+    conv.step(state, 1e-4)  # the hold puts it back
+    rec["second"] = comm.allgather(conv.figures())
+    run_.close()
+    return rec
+
+
 def main(case, out):
-    """`python tests/test_conversion_stage.py CASE OUT` (under mpirun): cluster or pocket."""
+    """`python tests/test_conversion_stage.py CASE OUT` (under mpirun): cluster, pocket or
+    held."""
     from mpi4py import MPI
 
+    if case == "held":
+        rec = held_pocket(out)
+        if MPI.COMM_WORLD.rank == 0:
+            json.dump(rec, open(f"{out}/result.json", "w"))
+        return
     if case == "pocket":
         rec = pocket_round_trip(out)
         if MPI.COMM_WORLD.rank == 0:
@@ -159,10 +207,10 @@ def main(case, out):
                    "figures": rec["figures"]}, open(f"{out}/result.json", "w"))
 
 
-def results(case, nprocs, tmp_path):
+def results(case, nprocs, tmp_path, timeout=900):
     out = tmp_path / f"{case}{nprocs}"
     out.mkdir()
-    run([__file__, case, out], nprocs=nprocs, timeout=900)
+    run([__file__, case, out], nprocs=nprocs, timeout=timeout)
     rec = json.load(open(out / "result.json"))
     return (rec, np.load(out / "phi.npy")) if case == "cluster" else rec
 
@@ -222,6 +270,28 @@ def test_pocket_to_bubbles_and_back_within_2_percent(tmp_path):
     back = (r["air3"] - r["air0"]) / pocket
     print(f"pocket {pocket:.4e} -> bubbles -> level set: {back:.5f} of its air")
     assert abs(back - 1.0) < 0.02
+
+
+@pytest.mark.mpi
+def test_the_hold_of_a_pocket_on_one_rank_is_the_same_on_every_rank(tmp_path):
+    """The hold (conversion.hold) of a pocket whose cells all lie on one rank: on 2 and 3 ranks
+    (3 oversubscribed) every rank's figures are the same and those of 1 rank. The ranks that
+    own none of the pocket's cells summed their (no) cells with np.bincount, which gives int64
+    zeros for an empty input, into an Allreduce whose other rank passed float64: the sums came
+    back as garbage there (held_air -1.7e10 m^3 on rank 1 of make demo's pour at step 182), the
+    ranks' pocket tables parted and the run hung (session 8). Each run has a timeout."""
+    runs = {n: results("held", n, tmp_path, timeout=300) for n in (1, 2, 3)}
+    one, eroded = runs[1]["second"][0], runs[1]["eroded"]
+    print({n: (r["cells"], r["eroded"], r["second"][0]["held_air"]) for n, r in runs.items()})
+    assert one["pockets"] == 1 and one["to_bubbles"] == 0
+    assert abs(one["held_air"] / eroded - 1.0) < 1e-6  # the hold put back what was eroded
+    for n in (2, 3):
+        r = runs[n]
+        assert 0 in r["cells"] and sum(r["cells"]) == runs[1]["cells"][0]  # a rank without any
+        for search in ("first", "second"):
+            assert all(f == r[search][0] for f in r[search])  # every rank, the same figures
+        for key in ("held_air", "pocket_air", "levelset_air", "pockets", "to_bubbles"):
+            assert abs(r["second"][0][key] - one[key]) <= 1e-9 * one["pocket_air"], key
 
 
 def test_a_written_cluster_is_what_the_reinitialisation_keeps(tmp_path):

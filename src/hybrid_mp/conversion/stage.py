@@ -422,7 +422,7 @@ class Conversion(Stage):
         at = np.searchsorted(which, keys)
         mine = at < len(which)
         mine[mine] = which[at[mine]] == keys[mine]
-        out = np.bincount(at[mine], values[mine], len(which))
+        out = _sums(at[mine], values[mine], len(which))
         if self.grid.comm.size > 1:
             self.grid.comm.Allreduce(_mpi().IN_PLACE, out)
         return out
@@ -489,7 +489,7 @@ class Conversion(Stage):
         values = work.owned_values(cells)
 
         def air(shift):
-            a = np.bincount(owner, 1.0 - heaviside_water(values + shift[owner], h), len(groups))
+            a = _sums(owner, 1.0 - heaviside_water(values + shift[owner], h), len(groups))
             out = np.empty_like(a)
             comm.Allreduce(a, out, op=MPI.SUM)
             return out * h**dim
@@ -509,8 +509,8 @@ class Conversion(Stage):
         if moved.any():  # (a step that holds nothing copies nothing)
             work.set_owned(cells[moved], values[moved] + shift[owner][moved])
         # each held pocket's own air after the shift (a group's pockets share one shift)
-        mine = np.bincount(np.searchsorted(chosen, flat[cells]),
-                           1.0 - heaviside_water(values + shift[owner], h), len(chosen))
+        mine = _sums(np.searchsorted(chosen, flat[cells]),
+                     1.0 - heaviside_water(values + shift[owner], h), len(chosen))
         each = np.empty_like(mine)
         comm.Allreduce(mine, each, op=MPI.SUM)
         rows = np.searchsorted(table["label"], chosen)
@@ -771,6 +771,16 @@ def _near_open(labels, shape, owned):
     out = np.zeros(shape, dtype=bool)
     out[owned] = labels == OPEN
     return out
+
+
+def _sums(index, weights, n):
+    """np.bincount(index, weights, n) as float64 also when `index` is empty: numpy returns
+    int64 zeros then, and a rank that owns none of the cells passed that buffer to an
+    Allreduce whose other ranks passed float64 (MPI does not check): the sums came back as
+    garbage on some ranks, the hold's bisection and its table parted, and in make demo's 2-rank
+    pour one rank turned 3 pockets into bubbles while the other had none (the hang of session 8,
+    docs/conversion.md)."""
+    return np.bincount(index, weights, n).astype(np.float64, copy=False)
 
 
 def _air_fraction(work, mask, h):
