@@ -94,36 +94,57 @@ def _parsed(changes):
     return out
 
 
+class _Pool:
+    """Collective: pour at 16^3 without its jet (a pool 0.25 deep, the conversion on, plus
+    `changes`) built by hand, to write pockets into and step its conversion stage alone."""
+
+    def __init__(self, out, changes=()):
+        from hybrid_mp import api
+
+        config = api.scene("pour", _parsed(["inflow.face=none", "grid.resolution=16",
+                                            "initial.depth=0.25", *changes]))
+        self.run = api.Run(config, out)
+        self.state = self.run.state
+        self.comm, self.iface = self.state.grid.comm, self.state.interface
+        self.conv = next(s for s in self.run.sim.stages if s.name == "conversion")
+        self.phi, self.leaf = self.iface.phi_leaf, self.iface.leaf
+
+    def air(self):
+        """The level set's smeared air (all ranks)."""
+        from hybrid_mp.conversion.transfer import air_volume
+
+        return self.comm.allreduce(air_volume(self.phi.owned, self.leaf.h, self.leaf.dim))
+
+    def write(self, new):
+        """phi_leaf's owned cells = new (those that change, through Interface.set_phi)."""
+        changed = new != self.phi.owned
+        cells = np.argwhere(changed)[:, ::-1] + np.array(self.leaf.cells.own_start)
+        self.iface.set_phi(cells, new[changed])
+
+    def add_pocket(self, centre, radius):
+        """A spherical pocket of `radius` leaf cells around `centre` (x, y, z) in the water."""
+        X, Y, Z = self.leaf.coordinates(self.leaf.cells, ghosted=False)
+        d = np.sqrt((X - centre[0]) ** 2 + (Y - centre[1]) ** 2 + (Z - centre[2]) ** 2)
+        self.write(np.maximum(self.phi.owned, radius * self.leaf.h - d))
+
+
 def pocket_round_trip(out):
     """Collective: a pocket of radius 1.2 cells written into the pool (deep enough that its
     smeared band does not touch the surface's: open air would win there), turned into bubbles by
     the stage (to_bubbles = 2.9 cells), then back into the level set (to_levelset = 1); the
     level set's smeared air at each stage and the bubbles' air."""
-    from hybrid_mp import api
-    from hybrid_mp.conversion.transfer import air_volume, bubble_air
+    from hybrid_mp.conversion.transfer import bubble_air
 
-    config = api.scene("pour", _parsed(["inflow.face=none", "grid.resolution=16",
-                                        "initial.depth=0.25", "conversion.to_bubbles=2.9"]))
-    run_ = api.Run(config, out)
-    state = run_.state
-    comm, iface = state.grid.comm, state.interface
-    conv = next(s for s in run_.sim.stages if s.name == "conversion")
-    phi, leaf = iface.phi_leaf, iface.leaf
-
-    def air():
-        return comm.allreduce(air_volume(phi.owned, leaf.h, leaf.dim))
+    pool = _Pool(out, ["conversion.to_bubbles=2.9"])
+    state, comm, conv, air = pool.state, pool.comm, pool.conv, pool.air
 
     def bubble_total():
         bs = state.particles["bubbles"]
-        return comm.allreduce(float(bubble_air(bs["radius"], leaf.dim).sum())), bs.global_count()
+        mine = float(bubble_air(bs["radius"], pool.leaf.dim).sum())
+        return comm.allreduce(mine), bs.global_count()
 
     rec = {"air0": air()}
-    X, Y, Z = leaf.coordinates(leaf.cells, ghosted=False)
-    d = np.sqrt((X - 0.2) ** 2 + (Y - 0.1) ** 2 + (Z - 0.21) ** 2)  # 6 cells deep
-    new = np.maximum(phi.owned, 1.2 * leaf.h - d)
-    changed = new != phi.owned
-    cells = np.argwhere(changed)[:, ::-1] + np.array(leaf.cells.own_start)
-    iface.set_phi(cells, new[changed])
+    pool.add_pocket((0.2, 0.1, 0.21), 1.2)  # 6 cells deep
     rec["air1"] = air()
     conv.step(state, 1e-4)  # level set -> bubbles
     rec["air2"], rec["bubble_air2"] = air(), bubble_total()[0]
@@ -133,7 +154,7 @@ def pocket_round_trip(out):
     conv.step(state, 1e-4)  # and back
     rec["air3"], rec["bubbles3"] = air(), bubble_total()[1]
     rec["fig3"] = conv.figures()
-    run_.close()
+    pool.run.close()
     return rec
 
 
@@ -143,38 +164,19 @@ def held_pocket(out):
     at x = z = 0.06, in the first rank's block on 2 and 3 ranks, searched (the hold's target),
     eroded by 0.1 h on its cells, searched again with conversion.hold. Every rank's figures
     after each search, the air the erosion took, the pocket cells each rank owns."""
-    from hybrid_mp import api
-    from hybrid_mp.conversion.transfer import air_volume
-
-    config = api.scene("pour", _parsed(["inflow.face=none", "grid.resolution=16",
-                                        "initial.depth=0.25", "conversion.hold=true"]))
-    run_ = api.Run(config, out)
-    state = run_.state
-    comm, iface = state.grid.comm, state.interface
-    conv = next(s for s in run_.sim.stages if s.name == "conversion")
-    phi, leaf = iface.phi_leaf, iface.leaf
-    start = np.array(leaf.cells.own_start)
-
-    def air():
-        return comm.allreduce(air_volume(phi.owned, leaf.h, leaf.dim))
-
-    def write(new):
-        changed = new != phi.owned
-        iface.set_phi(np.argwhere(changed)[:, ::-1] + start, new[changed])
-
-    X, Y, Z = leaf.coordinates(leaf.cells, ghosted=False)
-    d = np.sqrt((X - 0.06) ** 2 + (Y - 0.1) ** 2 + (Z - 0.06) ** 2)  # 6 cells deep
-    write(np.maximum(phi.owned, 1.2 * leaf.h - d))
+    pool = _Pool(out, ["conversion.hold=true"])
+    state, comm, conv, phi = pool.state, pool.comm, pool.conv, pool.phi
+    pool.add_pocket((0.06, 0.1, 0.06), 1.2)  # 6 cells deep
     conv.step(state, 1e-4)  # the first search: what the hold keeps
     rec = {"first": comm.allgather(conv.figures())}
     inside = conv._pockets().labels >= 0  # the pocket's cells, its smeared band included
     rec["cells"] = comm.allgather(int(inside.sum()))
-    before = air()
-    write(np.where(inside, phi.owned - 0.1 * leaf.h, phi.owned))
-    rec["eroded"] = before - air()
+    before = pool.air()
+    pool.write(np.where(inside, phi.owned - 0.1 * pool.leaf.h, phi.owned))
+    rec["eroded"] = before - pool.air()
     conv.step(state, 1e-4)  # the hold puts it back
     rec["second"] = comm.allgather(conv.figures())
-    run_.close()
+    pool.run.close()
     return rec
 
 
