@@ -318,8 +318,7 @@ def base_schema():
                           "the open air, not pinched off from it) by one constant until its air "
                           "is theirs after that search's conversions: the level set's own loss "
                           "of pockets a few cells across (some percent a step) does not enter "
-                          "the air budget (docs/conversion.md). Off by default: a 2-rank pour "
-                          "with it hung (docs/validation.md)"),
+                          "the air budget (docs/conversion.md). Off by default; pour has it on"),
             "to_bubbles": Param(2.0, "float", "a level-set air pocket inside the water whose "
                                 "equivalent diameter is below this many leaf cells becomes "
                                 "bubbles of the same air (smaller than to_levelset, so nothing "
