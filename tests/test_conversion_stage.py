@@ -87,7 +87,7 @@ def one_step(changes, out):
 def _parsed(changes):
     from hybrid_mp.app.config import parse_assignment
 
-    out = {"conversion.enabled": True}  # the pour scene ships with it off
+    out = {"conversion.enabled": True}  # (pour ships with it on; the tests ask for it)
     for c in changes:
         sec, name, value = parse_assignment(c)
         out[f"{sec}.{name}"] = value
