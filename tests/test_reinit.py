@@ -318,3 +318,85 @@ def test_rescaled_interface_cells_keep_a_strained_disc():
     t_rescaled = _disc_in_flow("rescale", "translate", 130, 5) - 1
     print(f"translated disc, radius 5 h: held {t_held:+.3%}, rescaled {t_rescaled:+.3%}")
     assert abs(t_rescaled - t_held) < 1e-3
+
+
+BOX_SCRIPT = r'''
+import sys
+import numpy as np
+from mpi4py import MPI
+from hybrid_mp.core.grid import Grid
+from hybrid_mp.interface.reinit import Reinitializer
+
+n = MPI.COMM_WORLD.size
+procs = {1: None, 2: (2, 1, 1), 3: (3, 1, 1)}[n]
+g = Grid((1.0, 1.0, 1.0), 24, proc_sizes=procs, ghost=4)  # (fa = 2 divides the offsets)
+X, Y, Z = g.coordinates(g.cells)
+rng = np.random.default_rng(5)
+f = 0.0 * X
+for _ in range(8):
+    k = rng.integers(1, 4, 3) * rng.choice([-1, 1], 3)
+    f = f + np.cos(2 * np.pi * (k[0] * X + k[1] * Y + k[2] * Z) + rng.uniform(0, 6.3))
+f = (f - 0.3) / 6.0  # far from a distance: the sweeps and second order have work
+lo, hi = np.array([5, 3, 6]), np.array([19, 14, 17])  # global (x, y, z) cells, across ranks
+start = np.array(g.cells.ghost_start)
+box = tuple(slice(int(np.clip(lo[d] - start[d], 0, f.shape[2 - d])),
+                  int(np.clip(hi[d] - start[d], 0, f.shape[2 - d]))) for d in (2, 1, 0))
+bad = 0
+for fa in (1, 2):
+    for keep in (True, "rescale"):
+        fb = tuple(slice(s.start // fa * fa, -(-s.stop // fa) * fa) for s in box)
+        region = np.zeros(f.shape, bool)
+        region[fb] = True
+        region &= np.abs(f) < 0.25  # holes: fixed cells inside the box
+        mask = region.astype(np.uint8)
+        if fa > 1:  # a block is active when any of its cells is in the region
+            m = np.zeros(tuple(-(-s // fa) for s in f.shape), bool)
+            for a in range(fa):
+                for b in range(fa):
+                    for c in range(fa):
+                        part = region[a::fa, b::fa, c::fa]
+                        m[tuple(slice(0, s) for s in part.shape)] |= part
+            mask = m.astype(np.uint8)
+        out = []
+        for use_box in (False, True):
+            phi = g.new_field("phi")
+            phi.data[...] = f
+            if use_box:  # nothing beyond the box and the ghost width may be read
+                wide = tuple(slice(max(s.start - g.ghost, 0), s.stop + g.ghost) for s in fb)
+                keepv = phi.data[wide].copy()
+                phi.data[...] = np.nan
+                phi.data[wide] = keepv
+            r = Reinitializer(g, band=8)
+            for _ in range(2):
+                r.reinitialize(phi, keep_interface=keep, active=(fa, mask),
+                               box=fb if use_box else None)
+            stats = dict(r.stats)
+            act = np.repeat(np.repeat(np.repeat(mask, fa, 0), fa, 1), fa, 2)[
+                tuple(slice(0, s) for s in f.shape)].astype(bool)
+            own = act[g.cells.owned]
+            out.append((phi.owned.copy(), stats, own))
+        (a, sa, own), (b, sb, _) = out
+        same = bool(np.array_equal(a[own], b[own])) and sa == sb
+        moved = MPI.COMM_WORLD.allreduce(int((a[own] != f[g.cells.owned][own]).sum()))
+        ok = MPI.COMM_WORLD.allreduce(int(not same))
+        if MPI.COMM_WORLD.rank == 0:
+            print(f"fa {fa} keep {keep}: box == whole block on {n} ranks: {ok == 0}; "
+                  f"cells moved {moved}; stats {sa}", flush=True)
+        bad += ok
+sys.exit(1 if bad else 0)
+'''
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("nprocs", [1, 2, 3])
+def test_a_box_gives_the_whole_blocks_values_bit_for_bit(mpi_script, nprocs):
+    """reinitialize(..., box=): the active cells of a box across the rank boundaries (with
+    holes of inactive cells inside it, per cell and per block of 2) get the values and stats
+    of the whole-block reinitialisation bit for bit, with every cell farther than the ghost
+    width from the box NaN (so none of them is read)."""
+    run = mpi_script(BOX_SCRIPT, "reinit_box.py")
+    log = run(nprocs=nprocs, timeout=240)
+    print(log)
+    assert log.count("box == whole block on") == 4 and "False" not in log
+    assert all(int(line.split("cells moved ")[1].split(";")[0]) > 100
+               for line in log.splitlines() if "cells moved" in line)

@@ -658,19 +658,28 @@ class Conversion(Stage):
         vel.update_ghosts()
 
     # -- helpers ---------------------------------------------------------------------------
-    def _redistance(self, block, region):
-        """Collective: the cells of `region` (bool, the ghosted leaf block's shape) of `block`
-        redistanced in place by the level-set stage's reinitialisation (its band, order and
-        interface rule), restricted to them: eq. 14's merge becomes what the next step's
-        reinitialisation would make of it (`transfer.write_clusters`, `redistance`)."""
+    def _redistance(self, block, region, box):
+        """Collective: the cells of `region` (bool, the ghosted leaf block's shape, True only
+        in `box`, (z, y, x) slices) of `block` redistanced in place by the level-set stage's
+        reinitialisation (its band, order and interface rule), restricted to them: eq. 14's
+        merge becomes what the next step's reinitialisation would make of it
+        (`transfer.write_clusters`, `redistance`). Only the box and the reinitialisation's
+        reach around it (the ghost width) are copied and visited: the same values as the
+        whole block's (`Reinitializer.reinitialize`'s box), at the cost of the box."""
         if self._scratch is None:
             self._scratch = self.leaf.new_field("conversion_scratch", self.leaf.cells)
-        f = self._scratch
-        f.data[...] = block
-        mask = region.astype(np.uint8)
+            self._region = np.zeros(block.shape, np.uint8)  # zero outside the call's box
+        f, mask, g = self._scratch, self._region, self.leaf.ghost
+        wide = tuple(slice(max(s.start - g, 0), min(s.stop + g, n))
+                     for s, n in zip(box, block.shape))
+        f.data[wide] = block[wide]
+        here = region[box]
+        mask[box] = here
         for _ in range(REDISTANCE_PASSES):
-            self.reinit.reinitialize(f, keep_interface=self.keep_interface, active=(1, mask))
-        block[region] = f.data[region]
+            self.reinit.reinitialize(f, keep_interface=self.keep_interface, active=(1, mask),
+                                     box=box)
+        mask[box] = 0
+        block[box][here] = f.data[box][here]
 
     def _pockets(self):
         return find_pockets(self.iface.phi_leaf, self.open_faces)

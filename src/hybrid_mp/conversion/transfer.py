@@ -98,9 +98,11 @@ def write_clusters(phi, owned, origin, h, dim, clusters, comm=None, rtol=1e-4, i
     Returns (c, added, written) arrays (one entry per cluster) and the flat indices (C order
     of the owned block) of the owned cells whose value changed, possibly repeated.
 
-    redistance (optional, collective): redistance(block, region) turns the ghosted block's
-    cells of `region` (bool, the block's shape) into the signed distance the level set's
-    reinitialisation makes of them, in place (ghosts too). Given, each trial iso-value's
+    redistance (optional, collective): redistance(block, region, box) turns the ghosted
+    block's cells of `region` (bool, the block's shape, True only inside `box`: (z, y, x)
+    slices of the block) into the signed distance the level set's reinitialisation makes of
+    them, in place (ghosts too); it reads the block within the box and the reinitialisation's
+    reach around it only. Given, each trial iso-value's
     merge is redistanced on its box widened by REDISTANCE_MARGIN cells before its air is
     measured, and the redistanced box is what is written: the next reinitialisation then
     finds a distance, not eq. 14's steep field, and leaves the air that was matched.
@@ -272,18 +274,20 @@ class _Redistanced:
         self.region = np.zeros(phi.shape, dtype=bool)
         for w in work:
             self.region[w.box] = True
+        self.box = _union(w.box for w in work)  # every trial's work stays in it
         if fixed is not None:
-            self.region &= ~fixed
+            self.region[self.box] &= ~fixed[self.box]
 
     def _fill(self, c, which):
         if self.scratch is None:
             self.scratch = self.phi.copy()
-        s = self.scratch
-        s[self.region] = self.phi[self.region]
+        s, b = self.scratch, self.box
+        here = self.region[b]
+        s[b][here] = self.phi[b][here]  # (outside the region s is phi)
         for i, w in enumerate(self.work):
             if which[i]:
                 s[w.box] = w.merged(c[i])
-        self.redistance(s, self.region)  # collective: every rank, every trial
+        self.redistance(s, self.region, b)  # collective: every rank, every trial
         return s
 
     def air(self, c, which):
@@ -352,6 +356,20 @@ def _rounds(clusters, h, dim, margin=0):
         meet = np.all((lo[:j] <= hi[j]) & (hi[:j] >= lo[j]), axis=1)
         level[j] = level[:j][meet].max() + 1 if meet.any() else 0
     return [np.flatnonzero(level == r) for r in range(int(level.max()) + 1)]
+
+
+def _union(boxes):
+    """The smallest (z, y, x) slices holding every non-empty box (empty slices if none)."""
+    lo, hi = [None] * 3, [None] * 3
+    for box in boxes:
+        if any(s.stop <= s.start for s in box):
+            continue
+        for a, s in enumerate(box):
+            lo[a] = s.start if lo[a] is None else min(lo[a], s.start)
+            hi[a] = s.stop if hi[a] is None else max(hi[a], s.stop)
+    if lo[0] is None:
+        return (slice(0, 0),) * 3
+    return tuple(slice(a, b) for a, b in zip(lo, hi))
 
 
 def _box(shape, owned, origin, h, dim, pos, support, margin=0):

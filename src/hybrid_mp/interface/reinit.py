@@ -117,14 +117,14 @@ class Reinitializer:
         self.stats = {"sweeps": 0, "exchanges": 0, "max_shift": 0.0, "iterations": 0,
                       "interface_cells": 0}
 
-    def _sweeps(self, phi, fixed, mask, fa, rows, key):
-        """Rounds of 2^d first-order sweeps, each followed by a ghost refresh, until no value
-        moved by more than tol * h (collective), counted in stats[key]; SolverError when
-        max_iterations run out."""
+    def _sweeps(self, phi, fixed, mask, fa, rows, key, dims):
+        """Rounds of 2^d first-order sweeps of the owned box `dims`, each followed by a ghost
+        refresh, until no value moved by more than tol * h (collective), counted in
+        stats[key]; SolverError when max_iterations run out."""
         from mpi4py import MPI
 
         g = self.grid
-        ox, oy, oz, nx, ny, nz = self._dims(phi.layout)
+        ox, oy, oz, nx, ny, nz = dims
         for it in range(1, self.max_iterations + 1):
             change = sweeping.sweep(phi.data, fixed, ox, oy, oz, nx, ny, nz, g.dim, g.h, mask,
                                     fa, rows)
@@ -142,7 +142,7 @@ class Reinitializer:
         st["exchanges"] += it
         st[key] = it
 
-    def _second_order(self, phi, first, fixed, mask, fa, limit):
+    def _second_order(self, phi, first, fixed, mask, fa, limit, dims):
         """Refine the converged first-order distance (copied in `first`, ghosts valid) to
         second order in the cells with |first| < limit (collective). The cells are visited
         in increasing |first|, the order of the upwind graph, so one pass is exact on a
@@ -151,7 +151,7 @@ class Reinitializer:
         from mpi4py import MPI
 
         g = self.grid
-        ox, oy, oz, nx, ny, nz = self._dims(phi.layout)
+        ox, oy, oz, nx, ny, nz = dims
         cells = self._buffer("cells", (nx * ny * nz, 3), np.int64)
         keys = self._buffer("keys", (nx * ny * nz,), phi.data.dtype)
         n = sweeping.second_order_cells(first, fixed, ox, oy, oz, nx, ny, nz, limit, mask, fa,
@@ -183,12 +183,24 @@ class Reinitializer:
             a = self._buffers[name] = np.empty(shape, dtype=dtype)
         return a
 
-    def _dims(self, layout):
+    def _dims(self, layout, box=None, fa=0):
+        """(ox, oy, oz, nx, ny, nz): the owned cells (ghosted indices of the first, sizes), or
+        those of them in `box` ((z, y, x) slices of ghosted indices), widened to whole blocks
+        of fa cells (the sweep visits whole blocks)."""
         ox, oy, oz = layout.owned_offset
         nx, ny, nz = layout.own_shape
-        return ox, oy, oz, nx, ny, nz
+        if box is None:
+            return ox, oy, oz, nx, ny, nz
+        f = max(fa, 1)
+        lo, n = [ox, oy, oz], [nx, ny, nz]
+        for d in range(3):
+            s = box[2 - d]
+            a = max(lo[d], (s.start // f) * f)
+            b = max(min(lo[d] + n[d], -(-s.stop // f) * f), a)
+            lo[d], n[d] = a, b - a
+        return lo[0], lo[1], lo[2], n[0], n[1], n[2]
 
-    def reinitialize(self, phi, keep_interface=False, active=None):
+    def reinitialize(self, phi, keep_interface=False, active=None, box=None):
         """Turn the owned values of `phi` into a signed distance, in place; refresh its ghosts.
 
         keep_interface: True: hold interface cells at their value rather than rescale them;
@@ -197,11 +209,17 @@ class Reinitializer:
         [kk // fa, jj // fa, ii // fa] of phi's ghosted indices (`kernels.sweeping`): only
         cells of active blocks are initialised and swept, the others keep their values and
         are boundary data. None (default): every cell, as before.
+        box (optional, with active): (z, y, x) slices of phi's ghosted indices that hold every
+        active cell (ghosts included): the kernels and copies then visit that box only, and
+        cells of phi outside it and more than the ghost width away are neither read nor
+        written (they may hold anything). The result is the one without `box`, bit for bit:
+        the same cells are visited in the same order (the conversion's eq. 14 redistances a
+        cluster's box this way: the cost follows the box, not the block).
         """
         with log_event("reinitialize"):
-            return self._reinitialize(phi, keep_interface, active)
+            return self._reinitialize(phi, keep_interface, active, box)
 
-    def _reinitialize(self, phi, keep_interface, active):
+    def _reinitialize(self, phi, keep_interface, active, box=None):
         g = self.grid
         if keep_interface == "rescale" and g.ghost < 2:
             raise UsageError("rescaling the interface cells needs a grid ghost width >= 2")
@@ -211,24 +229,39 @@ class Reinitializer:
         comm = g.comm
         from mpi4py import MPI
 
-        ox, oy, oz, nx, ny, nz = self._dims(lay)
+        if box is not None and active is None:
+            raise UsageError("a reinitialisation box needs an active mask")
+        dims = self._dims(lay, box, 0 if active is None else int(active[0]))
+        ox, oy, oz, nx, ny, nz = dims
         dim, h = g.dim, g.h
+        gz, gy, gx = phi.data.shape
+        if box is None:
+            whole = (slice(0, gz), slice(0, gy), slice(0, gx))
+        else:  # the box and the stencils' reach around it (the ghost width)
+            whole = tuple(slice(max(s.start - g.ghost, 0), min(s.stop + g.ghost, n))
+                          for s, n in zip(box, phi.data.shape))
         if active is None:
             fa, mask, rows = 0, NO_MASK, sweeping.NO_ROWS
         else:
             fa, mask = int(active[0]), active[1]
-            rows = np.ascontiguousarray(mask.any(axis=2).astype(np.uint8))
+            if box is None:
+                rows = np.ascontiguousarray(mask.any(axis=2).astype(np.uint8))
+            else:  # (rows outside the box are not visited)
+                rows = self._buffer("rows", mask.shape[:2], np.uint8)
+                bz, by, bx = (slice(s.start // fa, -(-s.stop // fa)) for s in box)
+                rows[bz, by] = mask[bz, by, bx].any(axis=2)
         phi.update_ghosts()
         exchanges = 1
         if fa == 0:
             phi0 = phi.data.copy()  # the input with valid ghosts, for the zero-crossing diagnostic
         else:  # only active blocks (ghosts included) are read
             phi0 = self._buffer("phi0", phi.data.shape, phi.data.dtype)
-            gz, gy, gx = phi.data.shape
-            sweeping.copy_active(phi.data, phi0, 0, 0, 0, gx, gy, gz, mask, fa)
+            z, y, x = whole
+            sweeping.copy_active(phi.data, phi0, x.start, y.start, z.start, x.stop - x.start,
+                                 y.stop - y.start, z.stop - z.start, mask, fa)
 
-        out = self._buffer("out", lay.own_shape[::-1], phi.data.dtype)
-        fixed = self._buffer("fixed", lay.own_shape[::-1], np.uint8)
+        out = self._buffer("out", (nz, ny, nx), phi.data.dtype)
+        fixed = self._buffer("fixed", (nz, ny, nx), np.uint8)
         n_iface, n_bad = sweeping.interface_init(
             phi.data, out, fixed, ox, oy, oz, nx, ny, nz, dim, h, self.cap,
             2 if keep_interface == "rescale" else int(bool(keep_interface)),
@@ -259,23 +292,24 @@ class Reinitializer:
         phi.update_ghosts()
         exchanges += 1
         self.stats["exchanges"] = exchanges
-        self._sweeps(phi, fixed, mask, fa, rows, "iterations")
+        self._sweeps(phi, fixed, mask, fa, rows, "iterations", dims)
         if self.order == 2:
             near = min(self.cap, self.SECOND_ORDER_BAND * h)
-            # the whole array: cells beside the mask are read too (to decide upwind)
+            # the whole array (or box and reach): cells beside the mask are read too (to
+            # decide upwind)
             first = self._buffer("first", phi.data.shape, phi.data.dtype)
-            np.copyto(first, phi.data)
-            self._second_order(phi, first, fixed, mask, fa, near)
+            first[whole] = phi.data[whole]
+            self._second_order(phi, first, fixed, mask, fa, near, dims)
             if near < self.cap:
                 # beyond the second-order band: first order again, from the refined values
                 # (cells outside a mask hold +-cap, so they are left as they are)
-                own = phi.owned
+                own = phi.data[oz:oz + nz, oy:oy + ny, ox:ox + nx]
                 fixed |= np.abs(own) < near
                 far = fixed == 0
                 own[far] = np.where(own[far] <= 0.0, -self.cap, self.cap)
                 phi.update_ghosts()
                 self.stats["exchanges"] += 1
-                self._sweeps(phi, fixed, mask, fa, rows, "iterations_far")
+                self._sweeps(phi, fixed, mask, fa, rows, "iterations_far", dims)
         shift = sweeping.crossing_shift(phi0, phi.data, ox, oy, oz, nx, ny, nz, dim, mask, fa)
         self.stats["max_shift"] = comm.allreduce(float(shift), op=MPI.MAX) * h
         return phi
