@@ -23,6 +23,9 @@ from bench_conversion import _best  # (this directory)
 from hybrid_mp.stack import init_petsc
 
 
+ONLY_BOX = False  # (a profiling switch)
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--leaf", type=int, default=128)
@@ -83,7 +86,7 @@ def main():
         return run
 
     out = {}
-    for name, fn in (("box", boxed), ("whole block", whole)):
+    for name, fn in ((("box", boxed), ("whole block", whole)) if not ONLY_BOX else (("box", boxed), ("whole block", boxed))):
         out[name] = _best(comm, args.reps, write(fn), lambda: phi.data.copy())
     (tb, cb, (pb, c_b, ok_b)), (tw, cw, (pw, c_w, ok_w)) = out["box"], out["whole block"]
     same = comm.allreduce(int(np.array_equal(pb, pw) and np.array_equal(c_b, c_w)

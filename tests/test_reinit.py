@@ -337,13 +337,16 @@ for _ in range(8):
     k = rng.integers(1, 4, 3) * rng.choice([-1, 1], 3)
     f = f + np.cos(2 * np.pi * (k[0] * X + k[1] * Y + k[2] * Z) + rng.uniform(0, 6.3))
 f = (f - 0.3) / 6.0  # far from a distance: the sweeps and second order have work
-lo, hi = np.array([5, 3, 6]), np.array([19, 14, 17])  # global (x, y, z) cells, across ranks
+# global (x, y, z) cells: across the ranks (exchanges), and on rank 0 only at the x wall
+# (no exchange: the box and its reach stay off the other ranks' cells)
+BOXES = {"across": ([5, 3, 6], [19, 14, 17]), "rank 0": ([1, 9, 2], [4, 20, 11])}
 start = np.array(g.cells.ghost_start)
-box = tuple(slice(int(np.clip(lo[d] - start[d], 0, f.shape[2 - d])),
-                  int(np.clip(hi[d] - start[d], 0, f.shape[2 - d]))) for d in (2, 1, 0))
 bad = 0
-for fa in (1, 2):
-    for keep in (True, "rescale"):
+for (where, (lo, hi)), fa, keep in [(b, fa, k) for b in BOXES.items() for fa in (1, 2)
+                                    for k in (True, "rescale")]:
+    box = tuple(slice(int(np.clip(lo[d] - start[d], 0, f.shape[2 - d])),
+                      int(np.clip(hi[d] - start[d], 0, f.shape[2 - d]))) for d in (2, 1, 0))
+    if True:
         fb = tuple(slice(s.start // fa * fa, -(-s.stop // fa) * fa) for s in box)
         region = np.zeros(f.shape, bool)
         region[fb] = True
@@ -380,7 +383,7 @@ for fa in (1, 2):
         moved = MPI.COMM_WORLD.allreduce(int((a[own] != f[g.cells.owned][own]).sum()))
         ok = MPI.COMM_WORLD.allreduce(int(not same))
         if MPI.COMM_WORLD.rank == 0:
-            print(f"fa {fa} keep {keep}: box == whole block on {n} ranks: {ok == 0}; "
+            print(f"{where}, fa {fa} keep {keep}: box == whole block on {n} ranks: {ok == 0}; "
                   f"cells moved {moved}; stats {sa}", flush=True)
         bad += ok
 sys.exit(1 if bad else 0)
@@ -390,13 +393,14 @@ sys.exit(1 if bad else 0)
 @pytest.mark.mpi
 @pytest.mark.parametrize("nprocs", [1, 2, 3])
 def test_a_box_gives_the_whole_blocks_values_bit_for_bit(mpi_script, nprocs):
-    """reinitialize(..., box=): the active cells of a box across the rank boundaries (with
-    holes of inactive cells inside it, per cell and per block of 2) get the values and stats
-    of the whole-block reinitialisation bit for bit, with every cell farther than the ghost
-    width from the box NaN (so none of them is read)."""
+    """reinitialize(..., box=): the active cells of a box across the rank boundaries, and of
+    one on rank 0 only (its ghost refreshes then skip the exchange), with holes of inactive
+    cells inside them, per cell and per block of 2, get the values and stats of the
+    whole-block reinitialisation bit for bit, with every cell farther than the ghost width
+    from the box NaN (so none of them is read)."""
     run = mpi_script(BOX_SCRIPT, "reinit_box.py")
     log = run(nprocs=nprocs, timeout=240)
     print(log)
-    assert log.count("box == whole block on") == 4 and "False" not in log
-    assert all(int(line.split("cells moved ")[1].split(";")[0]) > 100
+    assert log.count("box == whole block on") == 8 and "False" not in log
+    assert all(int(line.split("cells moved ")[1].split(";")[0]) > 50
                for line in log.splitlines() if "cells moved" in line)

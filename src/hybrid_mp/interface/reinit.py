@@ -128,7 +128,7 @@ class Reinitializer:
         for it in range(1, self.max_iterations + 1):
             change = sweeping.sweep(phi.data, fixed, ox, oy, oz, nx, ny, nz, g.dim, g.h, mask,
                                     fa, rows)
-            phi.update_ghosts()
+            self._refresh()
             change = g.comm.allreduce(float(change), op=MPI.MAX)
             if change <= self.tol * g.h:
                 break
@@ -161,7 +161,7 @@ class Reinitializer:
         for it in range(1, self.max_iterations + 1):
             change = sweeping.second_order_pass(phi.data, first, cells, order, g.dim, g.h,
                                                 limit)
-            phi.update_ghosts()
+            self._refresh()
             if serial:  # no ghost carries another block's values: one pass is the answer
                 break
             change = g.comm.allreduce(float(change), op=MPI.MAX)
@@ -173,6 +173,34 @@ class Reinitializer:
                 f"{self.max_iterations} passes (last change {change / g.h:.3g} h)")
         self.stats["exchanges"] += it
         self.stats["iterations2"] = it
+
+    def _refresher(self, phi, box):
+        """The ghost refresh of a call: phi.update_ghosts, or with a box the parts of it that
+        reach the box and the stencils' reach around it (the ghost width): the exchange with
+        the other ranks (and across periodic seams) when the box meets such ghosts on any rank
+        (collective: every rank decides the same), the wall mirrors when it meets a wall's on
+        this rank; nothing else is read."""
+        if box is None:
+            return phi.update_ghosts
+        g, lay = self.grid, phi.layout
+        start, size = lay.owned_offset, lay.own_shape
+        walls = exchange = False
+        for d in range(g.dim if all(s.stop > s.start for s in box) else 0):
+            s = box[2 - d]
+            for side, reach in ((0, s.start - g.ghost < start[d]),
+                                (1, s.stop + g.ghost > start[d] + size[d])):
+                edge = (lay.own_start[d] + side * size[d]) == side * lay.global_shape[d]
+                if not reach:
+                    continue
+                if edge and not g.periodic[d]:
+                    walls = True
+                else:
+                    exchange = True
+        from mpi4py import MPI
+
+        if g.petsc_ghosts and g.comm.allreduce(int(exchange), op=MPI.MAX):
+            return phi.update_ghosts
+        return phi.fill_wall_ghosts if walls else (lambda: None)
 
     def _buffer(self, name, shape, dtype):
         """A reused scratch array (uninitialised; the kernels write what they read)."""
@@ -212,7 +240,8 @@ class Reinitializer:
         box (optional, with active): (z, y, x) slices of phi's ghosted indices that hold every
         active cell (ghosts included): the kernels and copies then visit that box only, and
         cells of phi outside it and more than the ghost width away are neither read nor
-        written (they may hold anything). The result is the one without `box`, bit for bit:
+        written (they may hold anything), and ghosts are refreshed only where the box reaches
+        them (`_refresher`). The result is the one without `box`, bit for bit:
         the same cells are visited in the same order (the conversion's eq. 14 redistances a
         cluster's box this way: the cost follows the box, not the block).
         """
@@ -250,7 +279,8 @@ class Reinitializer:
                 rows = self._buffer("rows", mask.shape[:2], np.uint8)
                 bz, by, bx = (slice(s.start // fa, -(-s.stop // fa)) for s in box)
                 rows[bz, by] = mask[bz, by, bx].any(axis=2)
-        phi.update_ghosts()
+        self._refresh = self._refresher(phi, box)  # (the sweeps' too)
+        self._refresh()
         exchanges = 1
         if fa == 0:
             phi0 = phi.data.copy()  # the input with valid ghosts, for the zero-crossing diagnostic
@@ -281,7 +311,7 @@ class Reinitializer:
                 else:
                     sweeping.copy_active(np.clip(phi.data, -self.cap, self.cap), phi.data,
                                          ox, oy, oz, nx, ny, nz, mask, fa)
-            phi.update_ghosts()
+            self._refresh()
             self.stats["exchanges"] += 1
             return phi
 
@@ -289,7 +319,7 @@ class Reinitializer:
             phi.owned[...] = out
         else:
             sweeping.copy_active(out, phi.data, ox, oy, oz, nx, ny, nz, mask, fa)
-        phi.update_ghosts()
+        self._refresh()
         exchanges += 1
         self.stats["exchanges"] = exchanges
         self._sweeps(phi, fixed, mask, fa, rows, "iterations", dims)
@@ -307,7 +337,7 @@ class Reinitializer:
                 fixed |= np.abs(own) < near
                 far = fixed == 0
                 own[far] = np.where(own[far] <= 0.0, -self.cap, self.cap)
-                phi.update_ghosts()
+                self._refresh()
                 self.stats["exchanges"] += 1
                 self._sweeps(phi, fixed, mask, fa, rows, "iterations_far", dims)
         shift = sweeping.crossing_shift(phi0, phi.data, ox, oy, oz, nx, ny, nz, dim, mask, fa)
