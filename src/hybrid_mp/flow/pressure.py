@@ -203,7 +203,7 @@ class Projection:
             defaults = GMG_OPTIONS
             self.mg = Hierarchy(grid, self._lo_kind, self._hi_kind,
                                 coarse="rediscretised" if preconditioner == "gmg-rediscretised"
-                                else "galerkin")
+                                else "galerkin", star=(self._cols, self._vals))
             self.mg.attach(ksp.getPC())
         for key, value in defaults.items():
             name = prefix + key

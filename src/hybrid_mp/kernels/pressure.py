@@ -60,3 +60,104 @@ def operator_values(vals, bx, by, bz, off, own, n, start, lo_kind, hi_kind, dim)
                 vals[row, 0] = diag
                 row += 1
 
+
+
+@jit
+def galerkin_plane(Iz, indptr, code, vals, offs, R, own, fstart, tabc, tabw, tlo, cstart,
+                   cshape, T, U, C):
+    """One plane (global coarse z index Iz) of the coarse operator P^T A P, P separable
+    (P = Px Py Pz, two entries a fine index and axis), A given by its owned rows.
+
+    Rows of A: owned fine cells in C order (z, y, x); entries indptr[r]:indptr[r + 1] with
+    values vals and offset codes code (offs[code] = (ox, oy, oz) in fine cells, |o| <= R).
+    tabc[d, t], tabw[d, t] (t = fine index - tlo[d], unwrapped): the two coarse columns
+    (unwrapped) and weights of P_d's row. Output C[y, x, Dz, Dy, Dx] (cshape padded coarse
+    cells from cstart, D = column - row + 2): this rank's share of the rows of the plane; the
+    sum over ranks is P^T A P. The triple sum is taken one axis at a time (z, then y, then x),
+    so a fine entry costs a few products instead of 64. T, U: work arrays (see galerkin_work).
+    """
+    nx, ny, nz = own[0], own[1], own[2]
+    W = 2 * R + 1
+    T[...] = 0.0
+    U[...] = 0.0
+    C[...] = 0.0
+    for kl in range(nz):  # z: T[Dz, y, x, oy, ox]
+        tz = fstart[2] + kl - tlo[2]
+        for e in range(2):
+            wa = tabw[2, tz, e]
+            if wa == 0.0 or tabc[2, tz, e] != Iz:
+                continue
+            for jl in range(ny):
+                for il in range(nx):
+                    r = il + nx * (jl + ny * kl)
+                    for q in range(indptr[r], indptr[r + 1]):
+                        v = vals[q]
+                        if v == 0.0:
+                            continue
+                        c = code[q]
+                        tb = tz + offs[c, 2]
+                        for f in range(2):
+                            wb = tabw[2, tb, f]
+                            if wb != 0.0:
+                                T[tabc[2, tb, f] - Iz + 2, jl, il, offs[c, 1] + R,
+                                  offs[c, 0] + R] += wa * wb * v
+    for jl in range(ny):  # y: U[Dz, Iy, Dy, x, ox]
+        ty = fstart[1] + jl - tlo[1]
+        for e in range(2):
+            wa = tabw[1, ty, e]
+            if wa == 0.0:
+                continue
+            iy = tabc[1, ty, e] - cstart[1]
+            for oy in range(W):
+                tb = ty + oy - R
+                for f in range(2):
+                    wb = tabw[1, tb, f]
+                    if wb == 0.0:
+                        continue
+                    w = wa * wb
+                    dy = tabc[1, tb, f] - tabc[1, ty, e] + 2
+                    for dz in range(5):
+                        for il in range(nx):
+                            for ox in range(W):
+                                t = T[dz, jl, il, oy, ox]
+                                if t != 0.0:
+                                    U[dz, iy, dy, il, ox] += w * t
+    for il in range(nx):  # x: C[Iy, Ix, Dz, Dy, Dx]
+        tx = fstart[0] + il - tlo[0]
+        for e in range(2):
+            wa = tabw[0, tx, e]
+            if wa == 0.0:
+                continue
+            ix = tabc[0, tx, e] - cstart[0]
+            for ox in range(W):
+                tb = tx + ox - R
+                for f in range(2):
+                    wb = tabw[0, tb, f]
+                    if wb == 0.0:
+                        continue
+                    w = wa * wb
+                    dx = tabc[0, tb, f] - tabc[0, tx, e] + 2
+                    for dz in range(5):
+                        for iy in range(cshape[1]):
+                            for dy in range(5):
+                                u = U[dz, iy, dy, il, ox]
+                                if u != 0.0:
+                                    C[iy, ix, dz, dy, dx] += w * u
+
+
+@jit
+def plane_indices(G, iz, mask, rows, cols):
+    """Global row and column indices of one plane of galerkin_plane's output: G[z, y, x] the
+    global index of each padded coarse cell (-1 outside the domain), padded by 2 more on every
+    side; iz the plane's padded z index; mask[y, x, k]: entry k = (Dz, Dy, Dx) is in the
+    matrix's pattern (else the column is -1, which PETSc skips)."""
+    ny, nx = rows.shape
+    for j in range(ny):
+        for i in range(nx):
+            rows[j, i] = G[iz + 2, j + 2, i + 2]
+            k = 0
+            for dz in range(5):
+                for dy in range(5):
+                    for dx in range(5):
+                        cols[j, i, k] = G[iz + dz, j + dy, i + dx] if mask[j, i, k] else -1
+                        k += 1
