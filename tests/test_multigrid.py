@@ -105,7 +105,7 @@ MPI_SCRIPT = textwrap.dedent("""
     import sys
     import numpy as np
     sys.path.insert(0, sys.argv[2])
-    from test_multigrid import _solve
+    from test_multigrid import _ptap_error, _solve
     from hybrid_mp.core.grid import Grid
 
     out = sys.argv[1]
@@ -116,6 +116,7 @@ MPI_SCRIPT = textwrap.dedent("""
     ]:
         g = Grid((1.0,) * dim, res, periodic=periodic)
         proj, stats, u = _solve(g, boundary, "gmg")
+        err = _ptap_error(proj)
         comm = g.comm
         lay = proj.pressure.layout
         parts = comm.gather((lay.owned_global, proj.pressure.owned.copy()), root=0)
@@ -125,6 +126,7 @@ MPI_SCRIPT = textwrap.dedent("""
                 p[sl] = v
             np.save(f"{out}_{name}.npy", p)
             print(name, stats["iterations"], proj.mg.nlevels, flush=True)
+            np.save(f"{out}_{name}_ptap.npy", np.array(err))
 """)
 
 
@@ -139,8 +141,53 @@ def test_one_two_and_three_ranks_agree(mpi_script, tmp_path):
             for n in (1, 2, 3)}
     print(outs)
     for name in ("closed2d", "open3d"):
+        for n in outs:  # the numba Galerkin product across ranks: MatPtAP's to round-off
+            assert np.load(tmp_path / f"r{n}_{name}_ptap.npy") < 1e-13
         p = {n: np.load(tmp_path / f"r{n}_{name}.npy") for n in outs}
         scale = np.abs(p[1]).max()
         assert scale > 0
         for n in (2, 3):
             np.testing.assert_allclose(p[n], p[1], rtol=0, atol=1e-7 * scale)
+
+
+def _ptap_error(proj):
+    """Largest relative Frobenius difference between the hierarchy's coarse operators and
+    PETSc's P^T A P chain from the fine operator (MatPtAP)."""
+    mg, B, err = proj.mg, proj.A, 0.0
+    for k in range(1, mg.nlevels):
+        B = B.ptap(mg.P[k - 1])
+        D = mg.A[k].copy()
+        D.axpy(-1.0, B)
+        err = max(err, D.norm(3) / B.norm(3))
+    return err
+
+
+@pytest.mark.parametrize("dim,res,boundary,periodic", [
+    (2, 64, {}, None),
+    (2, 32, {"y_upper": "open", "y_lower": "no-slip"}, (True, False)),
+    (3, 16, {"z_upper": "open"}, None),
+    (3, 24, {"z_upper": "open", "y_lower": "no-slip"}, (True, False, False)),
+])
+def test_coarse_operators_are_petscs_ptap(dim, res, boundary, periodic):
+    """The numba Galerkin product (multigrid._Galerkin) is MatPtAP's to round-off, with the
+    same nonzeros (measured 2e-16 to 5e-15 relative)."""
+    g = Grid((1.0,) * dim, res, periodic=periodic)
+    proj = _solve(g, boundary, "gmg")[0]
+    assert proj.mg.nlevels >= 3
+    assert _ptap_error(proj) < 1e-13
+    B = proj.A.ptap(proj.mg.P[0])
+    assert proj.mg.A[1].getInfo()["nz_used"] == B.getInfo()["nz_used"]
+
+
+def test_a_large_coarsest_grid_is_solved_by_boomeramg():
+    """150^2 halves once (75^2 = 5625 cells > COARSE_LU_MAX): the coarse solve is one
+    BoomerAMG V-cycle instead of LU, and the pressure is still BoomerAMG's."""
+    from hybrid_mp.flow.pressure import COARSE_LU_MAX
+
+    g = Grid((1.0, 1.0), 150)
+    (pa, sa, _), (pm, sm, _) = (_solve(g, {"y_upper": "open"}, pc) for pc in ("boomeramg", "gmg"))
+    assert pm.mg.levels[-1].size == 75 * 75 > COARSE_LU_MAX
+    assert pm.ksp.getPC().getMGCoarseSolve().getPC().getType() == "hypre"
+    p = np.abs(pa.pressure.owned).max()
+    np.testing.assert_allclose(pm.pressure.owned, pa.pressure.owned, rtol=0, atol=1e-8 * p)
+    assert sm["iterations"] <= 20

@@ -1,8 +1,8 @@
 """A cell-centred geometric multigrid hierarchy for the pressure (PETSc PCMG).
 
-    mg = Hierarchy(grid, lo_kind, hi_kind)        # once per grid (numpy, no loops over cells)
-    mg.attach(pc)                                  # pc: the KSP's PC, made PCMG with the levels
-    mg.update(A)                                   # every step: coarse operators from A
+    mg = Hierarchy(grid, lo_kind, hi_kind, star=(cols, vals))  # once per grid
+    mg.attach(pc)                   # pc: the KSP's PC, made PCMG with the levels
+    mg.update(A, pc)                # every step: coarse operators from A (whose rows are vals)
 
 Levels: level 0 is the grid; a coarse level halves every axis (coarse cell I covers fine cells
 2I and 2I + 1) while every global size is even, the coarse grid keeps 2 cells an axis (3 on a
@@ -16,11 +16,12 @@ Interpolation P (fine <- coarse): cell-centred (bi/tri)linear, per axis 3/4 of t
 wrapped cell. Restriction is P^T (PCMG's default), so the V-cycle with the same symmetric smoother
 down and up is symmetric, as CG needs.
 
-Coarse operators, "galerkin" (the default): P^T A P with the linear P, one sparse triple
-product per level and step (PETSc keeps the symbolic product, so a step redoes only the
-numeric one); 27 points a row on the first coarse level in 3D (9 in 2D), up to 125 below. It is
-the coarse operator that makes the coarse correction the best one in the A-norm, 1000:1 jumps
-included: 13 CG iterations at 32^2 to 512^2 on a 1000:1 bubble.
+Coarse operators, "galerkin" (the default): P^T A P with the linear P, computed every step by
+`_Galerkin` (a numba kernel, the triple sum one axis at a time, into a matrix preallocated once
+for its pattern; MatPtAP's to round-off, without the A P and P^T it keeps for the next product:
+0.9 GB a rank at 128^3 on 2 ranks); 81 points a row on the first coarse level in 3D (21 in 2D),
+up to 125 (25) below. It is the coarse operator that makes the coarse correction the best one in
+the A-norm, 1000:1 jumps included: 13 CG iterations at 32^2 to 512^2 on a 1000:1 bubble.
 "rediscretised" (Basilisk's way, poisson.h + multigrid-common.h: coarse face coefficients the
 average of the fine faces covering them, the same 5/7-point operator): with the constant
 interpolation P0 (a fine cell takes its parent's value), P0^T A P0 is the 5/7-point operator
@@ -102,6 +103,7 @@ class _Galerkin:
         PETSc = petsc()
         fine, coarse = mg.levels[k - 1], mg.levels[k]
         self.coarse, self.R, self._periodic = coarse, struct[3], mg.periodic
+        self._codes = None  # the next level's offset codes of this matrix's entries
         R = self.R
         lo, own = np.array(fine.own_start), np.array(fine.own_shape)
         self.own, self.fstart, self.tlo = own, lo, lo - R
@@ -130,7 +132,7 @@ class _Galerkin:
                                        nat[2][:, None, None]), -1).astype(np.int64)
         nx, ny = own[0], own[1]
         W = 2 * R + 1
-        self.T = np.zeros((5, ny, nx, W, W))
+        self.T = np.zeros((ny, 5, nx, W, W))
         self.U = np.zeros((5, cy, 5, nx, W))
         self.C = np.zeros((cy, cx, 5, 5, 5))
         itype = PETSc.IntType
@@ -195,20 +197,11 @@ class _Galerkin:
         """This level's matrix as the next level's fine operator (indptr, codes, values, 2);
         the codes are found once (the pattern does not change)."""
         ai, aj, av = self.A.getValuesCSR()
-        if getattr(self, "_codes", None) is None:
-            coarse = self.coarse
-            row = np.repeat(np.arange(coarse.local), np.diff(ai))
-            own = [c.reshape([-1 if 2 - d == ax else 1 for ax in range(3)])
-                   for d, c in enumerate(coarse.owned_cells())]
-            rnat = [np.broadcast_to(o, coarse.own_shape[::-1]).ravel()[row] for o in own]
-            code = np.zeros(aj.size, np.uint8)
-            for d, (r, c) in enumerate(zip(rnat, coarse.natural(aj.astype(np.int64)))):
-                D = c - r
-                if self._periodic[d]:  # the nearest image
-                    n = coarse.n[d]
-                    D = (D + n // 2) % n - n // 2
-                code += ((D + 2) * (1, 5, 25)[d]).astype(np.uint8)
-            self._codes = code
+        if self._codes is None:
+            c = self.coarse
+            self._codes = np.zeros(aj.size, np.uint8)
+            kp.csr_codes(ai, aj, np.array(c.own_start), np.array(c.own_shape), *c.starts,
+                         c.offset, np.array(c.n), np.array(self._periodic), self._codes)
         return ai.astype(np.int64), self._codes, av, 2
 
 

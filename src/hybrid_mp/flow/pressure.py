@@ -36,7 +36,8 @@ change of structure is an error instead of a silent reallocation.
 Solver: KSP CG with PCHYPRE BoomerAMG (preconditioner="boomeramg"), or with a geometric
 multigrid V-cycle on the grid's own hierarchy (preconditioner="gmg", PETSc PCMG; levels,
 interpolation and coarse operators in flow/multigrid.py, the V-cycle's options GMG_OPTIONS,
-which -pressure_mg_levels_... options override), options prefix `prefix` (default "pressure_"). Tuned
+which -pressure_mg_levels_... options override; the coarsest grid solved by LU up to
+COARSE_LU_MAX cells, by a tuned BoomerAMG V-cycle above), options prefix `prefix` (default "pressure_"). Tuned
 BoomerAMG settings (HMIS coarsening, ext+i interpolation, strong threshold 0.5, P_max 4,
 agg_nl 1, forward/backward hybrid Gauss-Seidel down/up) are put into the options database
 only where the user did not set that option, so `-pressure_pc_hypre_boomeramg_coarsen_type
@@ -106,6 +107,13 @@ GMG_OPTIONS = {"ksp_type": "cg", "ksp_norm_type": "unpreconditioned", "pc_type":
                # redundant LU of more ranks)
                "mg_coarse_pc_factor_shift_type": "nonzero",
                "mg_coarse_redundant_pc_factor_shift_type": "nonzero"}
+# The coarsest grid is solved by LU up to COARSE_LU_MAX cells; a larger one (a size that halves
+# few times: odd factors, or a grid that does not halve at all) by one tuned BoomerAMG V-cycle,
+# so gmg stays usable on any size (with no coarse level it is the BoomerAMG preconditioner).
+COARSE_LU_MAX = 4096
+COARSE_AMG_OPTIONS = dict({"mg_coarse_ksp_type": "preonly", "mg_coarse_pc_type": "hypre",
+                           "mg_coarse_pc_hypre_type": "boomeramg"},
+                          **{"mg_coarse_" + k: v for k, v in TUNED_OPTIONS.items()})
 PRECONDITIONERS = ("boomeramg", "gmg", "gmg-rediscretised")
 _DEFAULTS_SET = {}  # option name -> the value a Projection put there (not the user's)
 
@@ -200,11 +208,15 @@ class Projection:
             defaults = dict(SOLVER_OPTIONS, **(TUNED_OPTIONS if tuned else {}))
             self.mg = None
         else:
-            defaults = GMG_OPTIONS
             self.mg = Hierarchy(grid, self._lo_kind, self._hi_kind,
                                 coarse="rediscretised" if preconditioner == "gmg-rediscretised"
                                 else "galerkin", star=(self._cols, self._vals))
             self.mg.attach(ksp.getPC())
+            # the coarse solver named either way, so one Projection's choice is not the next's
+            lu = {"mg_coarse_ksp_type": "preonly",
+                  "mg_coarse_pc_type": "redundant" if grid.comm.size > 1 else "lu"}
+            defaults = dict(GMG_OPTIONS, **(COARSE_AMG_OPTIONS if self.mg.levels[-1].size
+                                            > COARSE_LU_MAX else lu))
         for key, value in defaults.items():
             name = prefix + key
             # a value another Projection put there is a default, not the user's choice
