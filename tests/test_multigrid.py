@@ -191,3 +191,14 @@ def test_a_large_coarsest_grid_is_solved_by_boomeramg():
     p = np.abs(pa.pressure.owned).max()
     np.testing.assert_allclose(pm.pressure.owned, pa.pressure.owned, rtol=0, atol=1e-8 * p)
     assert sm["iterations"] <= 20
+
+
+def test_gmg_ptap_gives_the_gmg_pressure():
+    """gmg-ptap: the same coarse operators by PETSc's MatPtAP, so the same iterations and
+    pressure to round-off's effect on the solve."""
+    g = Grid((1.0, 1.0, 1.0), 16)
+    (pk, sk, _), (pp, sp, _) = (_solve(g, {"z_upper": "open"}, pc) for pc in ("gmg", "gmg-ptap"))
+    assert pp.mg.galerkin == [] and pk.mg.galerkin
+    assert sk["iterations"] == sp["iterations"]
+    p = np.abs(pk.pressure.owned).max()
+    np.testing.assert_allclose(pp.pressure.owned, pk.pressure.owned, rtol=0, atol=1e-9 * p)

@@ -109,8 +109,11 @@ def base_schema():
                                     "each step) or gmg (a geometric multigrid V-cycle on the "
                                     "grid's own cell-centred hierarchy: coarse levels halve "
                                     "every axis while the sizes are even, trilinear "
-                                    "interpolation, Galerkin coarse operators, SOR smoothing; "
-                                    "flow/multigrid.py) or gmg-rediscretised (the same with "
+                                    "interpolation, Galerkin coarse operators, SOR smoothing, "
+                                    "the coarsest grid by LU up to 4096 cells, by BoomerAMG "
+                                    "above; flow/multigrid.py), gmg-ptap (the same operators "
+                                    "by PETSc's MatPtAP: less CPU, 0.6 GB more a rank at "
+                                    "128^3 on 2 ranks) or gmg-rediscretised (the same with "
                                     "Basilisk's face-averaged coarse coefficients: cheaper "
                                     "set-up, more iterations at 1000:1)",
                                     choices=PRESSURE_PRECONDITIONERS),

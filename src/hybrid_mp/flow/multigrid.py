@@ -22,6 +22,8 @@ for its pattern; MatPtAP's to round-off, without the A P and P^T it keeps for th
 0.9 GB a rank at 128^3 on 2 ranks); 81 points a row on the first coarse level in 3D (21 in 2D),
 up to 125 (25) below. It is the coarse operator that makes the coarse correction the best one in
 the A-norm, 1000:1 jumps included: 13 CG iterations at 32^2 to 512^2 on a 1000:1 bubble.
+"galerkin-ptap": the same operators by PETSc's MatPtAP (its A P and P^T kept for the next
+step's numeric product): 0.5-1 s less CPU a step at 128^3 on 2 ranks, 0.6 GB more a rank.
 "rediscretised" (Basilisk's way, poisson.h + multigrid-common.h: coarse face coefficients the
 average of the fine faces covering them, the same 5/7-point operator): with the constant
 interpolation P0 (a fine cell takes its parent's value), P0^T A P0 is the 5/7-point operator
@@ -38,7 +40,7 @@ from hybrid_mp.kernels import pressure as kp
 from hybrid_mp.kernels.pressure import DIRICHLET
 from hybrid_mp.stack import petsc
 
-COARSE = ("galerkin", "rediscretised")
+COARSE = ("galerkin", "galerkin-ptap", "rediscretised")
 
 
 def _coarse_ranges(ranges):
@@ -325,6 +327,8 @@ class Hierarchy:
             if self.coarse == "rediscretised":
                 self.A[k] = fine.ptap(self.P0[k - 1], result=self.A[k])
                 self.A[k].scale(0.5)
+            elif self.coarse == "galerkin-ptap":
+                self.A[k] = fine.ptap(self.P[k - 1], result=self.A[k])
             else:
                 op = ((self._indptr, self._codes, self._fine_vals.ravel(), 1) if k == 1
                       else self.galerkin[k - 2].operator())

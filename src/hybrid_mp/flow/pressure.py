@@ -114,7 +114,9 @@ COARSE_LU_MAX = 4096
 COARSE_AMG_OPTIONS = dict({"mg_coarse_ksp_type": "preonly", "mg_coarse_pc_type": "hypre",
                            "mg_coarse_pc_hypre_type": "boomeramg"},
                           **{"mg_coarse_" + k: v for k, v in TUNED_OPTIONS.items()})
-PRECONDITIONERS = ("boomeramg", "gmg", "gmg-rediscretised")
+PRECONDITIONERS = ("boomeramg", "gmg", "gmg-ptap", "gmg-rediscretised")
+# the multigrid's coarse operators (flow/multigrid.py) of each gmg preconditioner
+GMG_COARSE = {"gmg": "galerkin", "gmg-ptap": "galerkin-ptap", "gmg-rediscretised": "rediscretised"}
 _DEFAULTS_SET = {}  # option name -> the value a Projection put there (not the user's)
 
 
@@ -209,8 +211,7 @@ class Projection:
             self.mg = None
         else:
             self.mg = Hierarchy(grid, self._lo_kind, self._hi_kind,
-                                coarse="rediscretised" if preconditioner == "gmg-rediscretised"
-                                else "galerkin", star=(self._cols, self._vals))
+                                coarse=GMG_COARSE[preconditioner], star=(self._cols, self._vals))
             self.mg.attach(ksp.getPC())
             # the coarse solver named either way, so one Projection's choice is not the next's
             lu = {"mg_coarse_ksp_type": "preonly",
