@@ -41,6 +41,9 @@ from hybrid_mp.kernels.pressure import DIRICHLET
 from hybrid_mp.stack import petsc
 
 COARSE = ("galerkin", "galerkin-ptap", "rediscretised")
+# "galerkin": the first KERNEL_LEVELS coarse levels by the numba product, those below by
+# MatPtAP (whose reuse data there is 1/8 and less of the first level's)
+KERNEL_LEVELS = 1
 
 
 def _coarse_ranges(ranges):
@@ -249,9 +252,10 @@ class Hierarchy:
             self._indptr = np.arange(n + 1, dtype=np.int64) * k
             self._codes = np.tile(STAR_CODES[:k].astype(np.uint8), n)
             op = (self._indptr, self._codes, (cols >= 0).astype(float).ravel(), 1)
-            for k in range(1, self.nlevels):
+            for k in range(1, min(KERNEL_LEVELS, self.nlevels - 1) + 1):
+                if k > 1:
+                    op = self.galerkin[-1].operator()
                 self.galerkin.append(_Galerkin(self, k, op))
-                op = self.galerkin[-1].operator()
                 self.A[k] = self.galerkin[-1].A
 
     def _rows1d(self, d, i, nc, linear=True):
@@ -327,7 +331,7 @@ class Hierarchy:
             if self.coarse == "rediscretised":
                 self.A[k] = fine.ptap(self.P0[k - 1], result=self.A[k])
                 self.A[k].scale(0.5)
-            elif self.coarse == "galerkin-ptap":
+            elif self.coarse == "galerkin-ptap" or k > len(self.galerkin):
                 self.A[k] = fine.ptap(self.P[k - 1], result=self.A[k])
             else:
                 op = ((self._indptr, self._codes, self._fine_vals.ravel(), 1) if k == 1
