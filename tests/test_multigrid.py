@@ -107,6 +107,7 @@ MPI_SCRIPT = textwrap.dedent("""
     sys.path.insert(0, sys.argv[2])
     from test_multigrid import _ptap_error, _solve
     from hybrid_mp.core.grid import Grid
+    from hybrid_mp.flow import multigrid
 
     out = sys.argv[1]
     for name, dim, res, periodic, boundary in [
@@ -116,7 +117,9 @@ MPI_SCRIPT = textwrap.dedent("""
     ]:
         g = Grid((1.0,) * dim, res, periodic=periodic)
         proj, stats, u = _solve(g, boundary, "gmg")
-        err = _ptap_error(proj)
+        multigrid.KERNEL_LEVELS = 99  # the numba product on every level, across ranks
+        err = _ptap_error(_solve(g, boundary, "gmg")[0])
+        multigrid.KERNEL_LEVELS = 1
         comm = g.comm
         lay = proj.pressure.layout
         parts = comm.gather((lay.owned_global, proj.pressure.owned.copy()), root=0)
@@ -168,12 +171,18 @@ def _ptap_error(proj):
     (3, 16, {"z_upper": "open"}, None),
     (3, 24, {"z_upper": "open", "y_lower": "no-slip"}, (True, False, False)),
 ])
-def test_coarse_operators_are_petscs_ptap(dim, res, boundary, periodic):
+@pytest.mark.parametrize("kernel_levels", [1, 99])  # the first coarse level, every level
+def test_coarse_operators_are_petscs_ptap(dim, res, boundary, periodic, kernel_levels,
+                                          monkeypatch):
     """The numba Galerkin product (multigrid._Galerkin) is MatPtAP's to round-off, with the
     same nonzeros (measured 2e-16 to 5e-15 relative)."""
+    from hybrid_mp.flow import multigrid
+
+    monkeypatch.setattr(multigrid, "KERNEL_LEVELS", kernel_levels)
     g = Grid((1.0,) * dim, res, periodic=periodic)
     proj = _solve(g, boundary, "gmg")[0]
     assert proj.mg.nlevels >= 3
+    assert len(proj.mg.galerkin) == min(kernel_levels, proj.mg.nlevels - 1)
     assert _ptap_error(proj) < 1e-13
     B = proj.A.ptap(proj.mg.P[0])
     assert proj.mg.A[1].getInfo()["nz_used"] == B.getInfo()["nz_used"]

@@ -112,8 +112,8 @@ def base_schema():
                                     "interpolation, Galerkin coarse operators, SOR smoothing, "
                                     "the coarsest grid by LU up to 4096 cells, by BoomerAMG "
                                     "above; flow/multigrid.py), gmg-ptap (the same operators "
-                                    "by PETSc's MatPtAP: less CPU, 0.6 GB more a rank at "
-                                    "128^3 on 2 ranks) or gmg-rediscretised (the same with "
+                                    "by PETSc's MatPtAP on every level: 0.54 GB more a rank "
+                                    "at 128^3 on 2 ranks) or gmg-rediscretised (the same with "
                                     "Basilisk's face-averaged coarse coefficients: cheaper "
                                     "set-up, more iterations at 1000:1)",
                                     choices=PRESSURE_PRECONDITIONERS),

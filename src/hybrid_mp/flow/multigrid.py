@@ -16,14 +16,16 @@ Interpolation P (fine <- coarse): cell-centred (bi/tri)linear, per axis 3/4 of t
 wrapped cell. Restriction is P^T (PCMG's default), so the V-cycle with the same symmetric smoother
 down and up is symmetric, as CG needs.
 
-Coarse operators, "galerkin" (the default): P^T A P with the linear P, computed every step by
-`_Galerkin` (a numba kernel, the triple sum one axis at a time, into a matrix preallocated once
-for its pattern; MatPtAP's to round-off, without the A P and P^T it keeps for the next product:
-0.9 GB a rank at 128^3 on 2 ranks); 81 points a row on the first coarse level in 3D (21 in 2D),
+Coarse operators, "galerkin" (the default): P^T A P with the linear P, the first coarse level
+computed every step by `_Galerkin` (a numba kernel, the triple sum one axis at a time, into a
+matrix preallocated once for its pattern; MatPtAP's to round-off, without the A P and P^T that
+MatPtAP keeps for the next product, most of its 0.9 GB a rank at 128^3 on 2 ranks), the levels
+below by MatPtAP (KERNEL_LEVELS); 81 points a row on the first coarse level in 3D (21 in 2D),
 up to 125 (25) below. It is the coarse operator that makes the coarse correction the best one in
 the A-norm, 1000:1 jumps included: 13 CG iterations at 32^2 to 512^2 on a 1000:1 bubble.
-"galerkin-ptap": the same operators by PETSc's MatPtAP (its A P and P^T kept for the next
-step's numeric product): 0.5-1 s less CPU a step at 128^3 on 2 ranks, 0.6 GB more a rank.
+"galerkin-ptap": the same operators by PETSc's MatPtAP on every level (its A P and P^T kept
+for the next step's numeric product): at 128^3 on 2 ranks 0.1 s less CPU a step and 0.54 GB
+more a rank than "galerkin" (docs/performance.md, session 9).
 "rediscretised" (Basilisk's way, poisson.h + multigrid-common.h: coarse face coefficients the
 average of the fine faces covering them, the same 5/7-point operator): with the constant
 interpolation P0 (a fine cell takes its parent's value), P0^T A P0 is the 5/7-point operator
