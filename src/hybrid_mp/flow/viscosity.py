@@ -46,7 +46,7 @@ from hybrid_mp.core.aij import AIJValues
 from hybrid_mp.core.krylov import MaxNormTest
 from hybrid_mp.core.profiling import log_event
 from hybrid_mp.errors import SolverError, UsageError
-from hybrid_mp.kernels.stress import (add_viscous_stress, edge_viscosity, gather_codes,
+from hybrid_mp.kernels.stress import (add_viscous_stress, edge_viscosity, gather_points,
                                       stress_diagonal, stress_product, stress_rows)
 from hybrid_mp.stack import petsc
 
@@ -274,13 +274,15 @@ class Viscosity:
 
 class _Product:
     """R - dt S without its matrix (viscosity.matrix = "none"): petsc4py's context of a shell
-    matrix whose product is `kernels.stress.stress_product` on the increment's ghosted arrays,
-    filled by `gather_codes` from the ghost codes made local: +-(local index + 1) into [the
+    matrix whose product is `kernels.stress.stress_product` on the increment's ghosted arrays.
+    These are x's owned blocks copied in, then the points whose ghost code is not their own
+    entry (the layer around the owned block that the stencil reads, the fixed faces in it)
+    filled by `gather_points` from the codes made local: +-(local index + 1) into [the
     vector's local part, the values of other ranks' rows it reads], the latter brought by
     one PETSc scatter. So every ghost is what the assembled matrix's column says, and the
     product equals the matrix's to round-off. The diagonal (Jacobi): `stress_diagonal`.
-    Holds 3 ghosted index and 3 ghosted value arrays instead of the matrix (7.4 entries of 12
-    B a row as sbaij)."""
+    Holds 3 ghosted value arrays and the few points' codes instead of the matrix (7.4
+    entries of 12 B a row as sbaij)."""
 
     def __init__(self, visc):
         PETSc = petsc()
@@ -292,26 +294,42 @@ class _Product:
         self.ghosts = PETSc.Vec().createSeq(len(far), comm=PETSc.COMM_SELF)
         index = PETSc.IS().createGeneral(far.astype(PETSc.IntType), comm=PETSc.COMM_SELF)
         self.scatter = PETSc.Scatter().create(visc.x, index, self.ghosts, None)
-        self.codes, self.work, self.box = [], [], []
+        self.codes, self.work, self.points, self.owned, self.local = [], [], [], [], []
         for d in range(g.dim):
-            r, c = rows[d], visc.codes[d]
+            lay, r, c = g.faces[d], rows[d], visc.codes[d]
             local = np.where((r >= r0) & (r < r1), r - r0, n + np.searchsorted(far, r))
-            self.codes.append((np.sign(c) * (local + 1)).astype(np.int32))
-            self.work.append(np.zeros(g.faces[d].array_shape))
-            i0, i1, j0, j1, k0, k1 = visc.own[d]  # the owned block and one layer around it
-            sh = g.faces[d].array_shape[::-1]
-            lo = [max(a - 1, 0) for a in (i0, j0, k0)]
-            hi = [min(b + 1, m) for b, m in zip((i1, j1, k1), sh)]
-            self.box.append((lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]))
+            code = (np.sign(c) * (local + 1)).astype(np.int32)
+            # the owned block and the layer around it (what the stencil reads); of it the
+            # points that are not a copy of their own owned entry
+            i0, i1, j0, j1, k0, k1 = visc.own[d]
+            sh = lay.array_shape
+            box = np.zeros(sh, dtype=bool)
+            box[max(k0 - 1, 0):k1 + 1, max(j0 - 1, 0):j1 + 1, max(i0 - 1, 0):i1 + 1] = True
+            own = np.zeros(sh, dtype=bool)
+            own[lay.owned] = True
+            mine = np.zeros(sh, dtype=np.int64)
+            mine[lay.owned] = visc.offsets[d] + 1 + np.arange(visc.sizes[d]).reshape(
+                lay.own_shape[::-1])
+            self.local.append(code)  # (the diagonal's: which neighbour is the face itself)
+            special = box & ~(own & (code == mine))
+            self.points.append(np.flatnonzero(special))
+            self.codes.append(code.ravel()[self.points[-1]])
+            self.work.append(np.zeros(sh))
+            self.owned.append(lay.owned)
         if g.dim == 2:
-            self.codes.append(np.zeros((1, 1, 1), dtype=np.int32))
             self.work.append(np.zeros((1, 1, 1)))
+        self.flat = [w.reshape(-1) for w in self.work]
+        self.shapes = np.array([w.shape for w in self.work], dtype=np.int64)
+        self.cells = np.array(g.cells.array_shape, dtype=np.int64)
         # mu on the edges along each axis (the z axis in 2D), once per step
         self.edges = [np.zeros(g.cells.array_shape) for _ in range(1 if g.dim == 2 else 3)]
         visc.codes = None  # the matrix's columns are not needed any more
 
     def set(self, mu, inv_rho, dt):
         self.mu, self.inv_rho, self.dt = mu, inv_rho, dt
+        # the product's flat views (a copy only of an array that is not contiguous)
+        self.flat_mu = np.ascontiguousarray(mu).reshape(-1)
+        self.flat_inv_rho = [np.ascontiguousarray(a).reshape(-1) for a in inv_rho]
         for e, out in enumerate(self.edges):
             edge_viscosity(mu, 2 if self.v.grid.dim == 2 else e, out)
 
@@ -321,17 +339,20 @@ class _Product:
         self.scatter.scatter(x, self.ghosts, addv=PETSc.InsertMode.INSERT,
                              mode=PETSc.ScatterMode.FORWARD)
         xl, gl = x.getArray(readonly=True), self.ghosts.getArray(readonly=True)
+        xs = v._split(x, readonly=True)
         for d in range(g.dim):
-            gather_codes(self.codes[d], xl, gl, self.work[d], self.box[d])
+            self.work[d][self.owned[d]] = xs[d]
+            gather_points(self.points[d], self.codes[d], xl, gl, self.flat[d])
         c = self.dt / g.h**2
-        for d, (xd, yd) in enumerate(zip(v._split(x, readonly=True), v._split(y))):
+        for d, (xd, yd) in enumerate(zip(xs, v._split(y))):
             if g.dim == 2:
                 ea = eb = self.edges[0]
             else:  # the edges along the third axis of (d, a) and of (d, b)
                 a, b = [e for e in range(3) if e != d]
                 ea, eb = self.edges[3 - d - a], self.edges[3 - d - b]
-            stress_product(d, *self.work, xd, self.mu, ea, eb, self.inv_rho[d], v.own[d],
-                           v.rest[d], g.dim, c, yd)
+            stress_product(d, *self.flat, self.shapes, xd.reshape(-1), self.flat_mu,
+                           self.cells, ea.reshape(-1), eb.reshape(-1), self.flat_inv_rho[d],
+                           v.own[d], v.rest[d], g.dim, c, yd.reshape(-1))
 
     multTranspose = mult  # R - dt S is symmetric
 
@@ -339,8 +360,8 @@ class _Product:
         v, g = self.v, self.v.grid
         c = self.dt / g.h**2
         for d, dd in enumerate(v._split(diag)):
-            stress_diagonal(d, self.codes[d], self.mu, self.inv_rho[d], v.own[d], v.rest[d],
-                            g.dim, c, dd)
+            stress_diagonal(d, self.local[d], self.mu, self.inv_rho[d], v.own[d],
+                            v.rest[d], g.dim, c, dd)
 
 
 def off_block(indptr, cols, own):

@@ -27,6 +27,12 @@ inline = numba.njit(inline="always")
 # (measured: SL pass 56 ns/cell without NRT, 80-100 ns/cell with). Otherwise as `jit`.
 kernel = numba.njit(cache=True, nogil=True, fastmath=False, _nrt=False)
 
+# `kernel` with numpy's error model: x / 0 gives inf or nan instead of raising. The check
+# behind the raise is a branch in every iteration, which keeps LLVM from vectorising a loop
+# that divides (the matrix-free viscous product: 2.6x slower with it). Same values otherwise.
+kernel_ieee = numba.njit(cache=True, nogil=True, fastmath=False, _nrt=False,
+                         error_model="numpy")
+
 # `kernel` that may fuse a * b + c into one FMA instruction (LLVM's `contract`, nothing else
 # of fastmath: NaN and infinity rules stay). Values differ from `kernel`'s by rounding only;
 # the advection kernels are 10% faster with it (bench/bench_advection.py).

@@ -2,7 +2,9 @@
 (the explicit step, the implicit step's right-hand side) and the rows of the implicit step's
 matrix R - dt S, assembled from the same stencil."""
 
-from hybrid_mp.kernels import inline, kernel
+import numpy as np
+
+from hybrid_mp.kernels import inline, kernel, kernel_ieee
 
 
 @kernel
@@ -92,47 +94,104 @@ def _stress(U, A, B, k, j, i, dx, dy, dz, ax, ay, az, bx, by, bz, m0, mm, lo_a, 
 
 
 @kernel
-def gather_codes(codes, x, ghosts, out, box):
-    """out[p] = x's value at the point whose local code is codes[p] (see `stress_product`),
-    on the points of box = (i0, i1, j0, j1, k0, k1); 0 where the code is 0."""
+def gather_points(points, codes, x, ghosts, out):
+    """out[points[p]] = the value at local code codes[p] (see `stress_product`): x's entry,
+    or a ghost value from another rank, negated for a negative code; 0 for code 0. out is a
+    flat ghosted array; points are the few whose code is not their own owned entry (the
+    layer around the owned block, the fixed faces in it)."""
     n = x.size
-    i0, i1, j0, j1, k0, k1 = box
-    for k in range(k0, k1):
-        for j in range(j0, j1):
-            for i in range(i0, i1):
-                code = codes[k, j, i]
-                if code == 0:
-                    out[k, j, i] = 0.0
-                    continue
-                at = abs(code) - 1
-                val = x[at] if at < n else ghosts[at - n]
-                out[k, j, i] = val if code > 0 else -val
+    for p in range(points.size):
+        code = codes[p]
+        val = 0.0
+        if code != 0:
+            at = abs(code) - 1
+            val = x[at] if at < n else ghosts[at - n]
+            if code < 0:
+                val = -val
+        out[points[p]] = val
 
 
-@kernel
-def stress_product(d, u, v, w, x, mu, ea, eb, inv_rho, own, rest, dim, c, y):
+@inline
+def _flat(k, j, i, shape):
+    """The flat (C order) index of (k, j, i) in an array of `shape`, unsigned: an unsigned
+    index needs no negative-index wrap-around, which keeps LLVM from vectorising."""
+    return np.uint64((k * shape[1] + j) * shape[2] + i)
+
+
+@inline
+def _shear_flat(U, A, e, i, uc, um, up, ac, am, ap, apm, elo, ehi):
+    """`_shear` on flat arrays: the row bases (`_flat`) of U's neighbours along the axis,
+    of A's four points and of the two edges' viscosities in e, at unsigned column i."""
+    tau_lo = e[elo + i] * ((uc - U[um + i]) + (A[ac + i] - A[am + i]))
+    tau_hi = e[ehi + i] * ((U[up + i] - uc) + (A[ap + i] - A[apm + i]))
+    return tau_hi - tau_lo
+
+
+@kernel_ieee
+def stress_product(d, u, v, w, shapes, x, mu, cells, ea, eb, inv_rho, own, rest, dim, c, y):
     """y = (R - c S) x on the owned faces of component d, R = diag(rho): the implicit step's
-    operator without its matrix. u, v, w: ghosted arrays of x with the fixed faces (walls,
-    inflow planes) at zero and every ghost refreshed, made by `gather_codes` from local codes
-    +-(index + 1) into [x's local part, its ghost values from other ranks] (a wall mirror's
-    sign included); ea, eb: `edge_viscosity` of the edges along the axes other than d and a,
-    d and b (`_axes`; eb unused in 2D); x, y: (z, y, x) blocks of the owned faces of
-    component d in the local vectors; own / rest: the owned and the interior bounds (i0, i1,
-    j0, j1, k0, k1). A fixed face's row is rho x."""
-    U, A, B, dx, dy, dz, ax, ay, az, bx, by, bz = _axes(d, u, v, w)
+    operator without its matrix. u, v, w: the flat ghosted arrays of x (component shapes in
+    `shapes`, (3, 3) rows (z, y, x); in 2D w is unused) with the fixed faces (walls, inflow
+    planes) at zero and every ghost refreshed (`gather_points`: local codes +-(index + 1)
+    into [x's local part, its ghost values from other ranks], a wall mirror's sign
+    included); mu, ea, eb: flat cell arrays of shape `cells`: mu and `edge_viscosity` of the
+    edges along the axes other than d and a, d and b (`_axes`; eb unused in 2D); inv_rho:
+    component d's flat ghosted 1/rho; x, y: the flat (z, y, x) blocks of component d's owned
+    faces in the local vectors; own / rest: the owned and the interior bounds (i0, i1, j0,
+    j1, k0, k1). A fixed face's row is rho x. Flat arrays and unsigned row bases: the
+    innermost loop vectorises (`_flat`); the arithmetic is `_stress`'s, in its order."""
+    _, _, _, dx, dy, dz, ax, ay, az, bx, by, bz = _axes(d, mu, mu, mu)
+    U = u if d == 0 else (v if d == 1 else w)
+    a = 1 if d == 0 else 0
+    b = 1 if d == 2 else 2
+    A = u if a == 0 else v
+    B = v if b == 1 else w
+    sU, sA, sB = shapes[d], shapes[a], shapes[b]
     oi0, oi1, oj0, oj1, ok0, ok1 = own
     i0, i1, j0, j1, k0, k1 = rest
+    mx, my = oi1 - oi0, oj1 - oj0
     for k in range(ok0, ok1):
         for j in range(oj0, oj1):
-            for i in range(oi0, oi1):
-                xa = x[k - ok0, j - oj0, i - oi0]
-                val = (1.0 / inv_rho[k, j, i]) * xa  # rho x, as the matrix's rows
-                if i0 <= i < i1 and j0 <= j < j1 and k0 <= k < k1:
-                    val -= c * _stress(
-                        U, A, B, k, j, i, dx, dy, dz, ax, ay, az, bx, by, bz, mu[k, j, i],
-                        mu[k - dz, j - dy, i - dx], ea[k, j, i], ea[k + az, j + ay, i + ax],
-                        eb[k, j, i], eb[k + bz, j + by, i + bx], dim)
-                y[k - ok0, j - oj0, i - oi0] = val
+            ro = np.uint64(((k - ok0) * my + (j - oj0)) * mx - oi0)  # x's, y's row base
+            rU = _flat(k, j, 0, sU)
+            inner = j0 <= j < j1 and k0 <= k < k1
+            lo, hi = (i0, i1) if inner else (oi1, oi1)
+            for i in range(np.uint64(oi0), np.uint64(lo)):
+                y[ro + i] = (1.0 / inv_rho[rU + i]) * x[ro + i]  # rho x, as the matrix's rows
+            for i in range(np.uint64(hi), np.uint64(oi1)):
+                y[ro + i] = (1.0 / inv_rho[rU + i]) * x[ro + i]
+            if not inner:
+                continue
+            # row bases of every point the stencil reads (a negative offset along x is
+            # taken off the base: i - 1 >= 0 on the interior)
+            dm = np.uint64(dx)
+            um = _flat(k - dz, j - dy, 0, sU) - dm
+            udp = _flat(k + dz, j + dy, dx, sU)
+            uam, uap = _flat(k - az, j - ay, 0, sU) - np.uint64(ax), _flat(k + az, j + ay, ax, sU)
+            ubm, ubp = _flat(k - bz, j - by, 0, sU) - np.uint64(bx), _flat(k + bz, j + by, bx, sU)
+            ac, am = _flat(k, j, 0, sA), _flat(k - dz, j - dy, 0, sA) - dm
+            ap = _flat(k + az, j + ay, ax, sA)
+            apm = _flat(k + az - dz, j + ay - dy, ax, sA) - dm
+            bc, bm = _flat(k, j, 0, sB), _flat(k - dz, j - dy, 0, sB) - dm
+            bp = _flat(k + bz, j + by, bx, sB)
+            bpm = _flat(k + bz - dz, j + by - dy, bx, sB) - dm
+            mc, mlo = _flat(k, j, 0, cells), _flat(k - dz, j - dy, 0, cells) - dm
+            eah, ebh = _flat(k + az, j + ay, ax, cells), _flat(k + bz, j + by, bx, cells)
+            if dim == 3:  # two loops: a branch inside would keep it from vectorising
+                for i in range(np.uint64(i0), np.uint64(i1)):
+                    uc = U[rU + i]
+                    m0, mm = mu[mc + i], mu[mlo + i]
+                    s = 2.0 * (m0 * (U[udp + i] - uc) - mm * (uc - U[um + i]))
+                    s += _shear_flat(U, A, ea, i, uc, uam, uap, ac, am, ap, apm, mc, eah)
+                    s += _shear_flat(U, B, eb, i, uc, ubm, ubp, bc, bm, bp, bpm, mc, ebh)
+                    y[ro + i] = (1.0 / inv_rho[rU + i]) * x[ro + i] - c * s
+            else:
+                for i in range(np.uint64(i0), np.uint64(i1)):
+                    uc = U[rU + i]
+                    m0, mm = mu[mc + i], mu[mlo + i]
+                    s = 2.0 * (m0 * (U[udp + i] - uc) - mm * (uc - U[um + i]))
+                    s += _shear_flat(U, A, ea, i, uc, uam, uap, ac, am, ap, apm, mc, eah)
+                    y[ro + i] = (1.0 / inv_rho[rU + i]) * x[ro + i] - c * s
 
 
 @inline
