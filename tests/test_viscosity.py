@@ -68,9 +68,11 @@ def test_implicit_is_stable_far_above_the_explicit_limit():
 
 
 def bubble_case(scheme, dt_factor, res=32, rtol=1e-12, seed=0, boundary=None, matrix="sbaij",
-                tol=0.0):
+                tol=0.0, guess=None):
     """Variable mu and rho (a bubble, 10:1 in both, smeared over 3 cells), walls, a random
-    velocity: the increment of one viscous step of dt_factor x the explicit limit."""
+    velocity: the increment of one viscous step of dt_factor x the explicit limit. guess: a
+    rate field (`Viscosity.apply`) as a run keeps it, zero ("zero") or per component the
+    owned arrays to start from; then also its owned arrays after the step are returned."""
     boundary = boundary or {"x_lower": "free-slip", "x_upper": "free-slip",
                             "y_lower": "no-slip", "y_upper": "no-slip"}
     g = Grid((1.0, 1.0), res)
@@ -91,8 +93,14 @@ def bubble_case(scheme, dt_factor, res=32, rtol=1e-12, seed=0, boundary=None, ma
     before = [c.owned.copy() for c in vel.components]
     visc = Viscosity(g, boundary, scheme=scheme, rtol=rtol, matrix=matrix, tol=tol)
     dt = dt_factor * explicit_limit(g.h, 2, 0.01)
-    visc.apply(vel, mu, inv_rho, dt)
-    return g, vel, [c.owned - b for c, b in zip(vel.components, before)], visc
+    rate = None
+    if guess is not None:
+        rate = g.new_velocity("viscous_rate")
+        for c, a in zip(rate.components, guess if guess != "zero" else []):
+            c.owned[...] = a
+    visc.apply(vel, mu, inv_rho, dt, rate=rate)
+    out = g, vel, [c.owned - b for c, b in zip(vel.components, before)], visc
+    return out if rate is None else (*out, [c.owned.copy() for c in rate.components])
 
 
 def test_implicit_increment_matches_explicit_for_small_steps():
@@ -150,6 +158,27 @@ def test_tol_stops_at_the_velocity_residual_in_the_max_norm(tol, matrix):
     assert 1 <= its < its_ref
     assert diff <= 100 * tol  # ||A^-1 R||_inf is not 1, but far below 100 on this grid
 
+@pytest.mark.parametrize("matrix", ["sbaij", "none"])
+def test_the_solve_starts_from_the_rate_and_leaves_its_increment_there(matrix):
+    """With a rate field the solve starts from dt times it and leaves increment / dt in it:
+    from zero the same increment as from the explicit increment (to solver tolerance), and
+    the same solve started from its own result needs no iteration."""
+    _, _, plain, _ = bubble_case("implicit", 2.0, rtol=1e-8, matrix=matrix)
+    _, _, first, visc, rate = bubble_case("implicit", 2.0, rtol=1e-8, matrix=matrix,
+                                          guess="zero")
+    dt = 2.0 * explicit_limit(1.0 / 32, 2, 0.01)
+    scale = max(np.abs(a).max() for a in plain)
+    diff = max(np.abs(a - b).max() for a, b in zip(first, plain)) / scale
+    kept = max(np.abs(r * dt - a).max() for r, a in zip(rate, first)) / scale
+    _, _, again, warm, _ = bubble_case("implicit", 2.0, rtol=1e-8, matrix=matrix, guess=rate)
+    back = max(np.abs(a - b).max() for a, b in zip(again, first)) / scale
+    print(f"{matrix}: from zero {visc.stats['iterations']} iterations, max |du - du(explicit "
+          f"guess)| / max |du| = {diff:.1e}; rate * dt - du: {kept:.1e}; from the rate "
+          f"{warm.stats['iterations']} iterations, du moved by {back:.1e}")
+    assert diff < 1e-6 and kept < 1e-15
+    assert warm.stats["iterations"] == 0 < visc.stats["iterations"] and back < 1e-15
+
+
 def matrix_free_product(visc, vel, x, mu, inv_rho, dt):
     """y = (R - dt S) x by the stress kernel itself (what the assembled matrix must equal): x
     held at zero on the fixed faces, its ghosts refreshed by the velocity's rules; a fixed
@@ -172,7 +201,7 @@ def matrix_free_product(visc, vel, x, mu, inv_rho, dt):
     for d in range(g.dim):
         own = g.faces[d].owned
         s = np.zeros(g.faces[d].array_shape)
-        add_viscous_stress(d, u, v, w, mu, visc.ones[d], s, *visc.rest[d], g.dim,
+        add_viscous_stress(d, u, v, w, mu, np.ones(s.shape), s, *visc.rest[d], g.dim,
                            -dt / g.h**2)
         rho = 1.0 / inv_rho[d][own]
         out.append(np.where(inner[d], rho * xs[d] + s[own], rho * xs[d]))
@@ -327,9 +356,12 @@ def test_implicit_step_agrees_on_1_2_and_3_ranks(mpi_script, tmp_path, matrix):
 
 
 @pytest.mark.mpi
-def test_implicit_viscosity_run_restarts_exactly(tmp_path):
+@pytest.mark.parametrize("matrix", ["sbaij", "none"])
+def test_implicit_viscosity_run_restarts_exactly(tmp_path, matrix):
+    """Also the first guess (the last increment, `viscous_rate`) comes back from the
+    checkpoint: from another guess the solve would stop at another iterate."""
     args = ["rising-bubble", "--set", "grid.resolution=32", "--set", "viscosity.scheme=implicit",
-            "--t-end", "0.3", "--frames", "6", "--quiet"]
+            "--set", f"viscosity.matrix={matrix}", "--t-end", "0.3", "--frames", "6", "--quiet"]
     a, b = (final_state(d) for d in restarted_run(args, tmp_path, steps=9))
     for key in a:
         diff = np.abs(a[key] - b[key]).max()

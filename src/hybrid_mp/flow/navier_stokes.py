@@ -93,6 +93,11 @@ class TwoPhaseFlow(Stage):
         v = self.config["viscosity"]
         self.viscosity = Viscosity(g, self.boundary, prescribed, v["scheme"], v["rtol"],
                                    matrix=v["matrix"], tol=v["tol"])
+        self._viscous_rate = None  # the implicit solve's last increment / dt: its first guess
+        if v["scheme"] == "implicit":  # a state field, so a restart starts from the same one
+            rate = self._viscous_rate = g.new_velocity("viscous_rate")
+            state.fields["viscous_rate"] = rate
+            state.rebuildable.update(c.name for c in rate.components)  # zero if missing
         self._figures = {k: math.nan for k in ("iterations", "residual", "div_max", "setup_s",
                                                "solve_s", "amg_rebuilt", "kinetic_energy",
                                                "viscous_iterations", "momentum_faces")}
@@ -240,7 +245,7 @@ class TwoPhaseFlow(Stage):
         if self.mu_w == 0 and self.mu_a == 0:
             return
         inv_rho = [self._viscous_inv_rho(g, d, hw, beta) for d in range(g.dim)]
-        self.viscosity.apply(vel, self._viscosity(hw), inv_rho, dt)
+        self.viscosity.apply(vel, self._viscosity(hw), inv_rho, dt, rate=self._viscous_rate)
 
     def _viscosity(self, hw):
         """mu on the cells from the water indicator (viscosity.mu_blend): arithmetic,

@@ -21,7 +21,9 @@
   the ranks), which CG can use; on the 64^3 bubble it needs 8 iterations where Jacobi needs 22
   (docs/performance.md); any -viscosity_pc_type that takes the matrix works. KSP options prefix `viscosity_` (e.g.
   -viscosity_ksp_monitor); the convergence test uses the unpreconditioned residual
-  relative to ||dt S(u)||, the first guess is the explicit increment. Backward Euler's error
+  relative to ||dt S(u)||; the first guess is the last step's increment rescaled to this
+  dt (`apply`'s rate: the flow keeps it as the state field `viscous_rate`, so a checkpoint
+  holds it and a restart is exact; zero on the first step). Backward Euler's error
   is first order in dt, as the explicit form's; the same scheme as Popinet's Basilisk
   `viscosity.h` (backward Euler for the full stress with variable mu, solved there by
   multigrid).
@@ -31,7 +33,7 @@
   when mu's ghosts hold their cells' values and dt is every rank's, as in a run. "none"
   holds no matrix: a PETSc shell whose product is the stress kernel on the increment's
   ghosts, gathered through the same ghost codes (`_Product`; equal to the matrix's product
-  to round-off), preconditioned by Jacobi; PCs that need
+  to round-off; its right-hand side is the same kernel's), preconditioned by Jacobi; PCs that need
   the matrix's entries (sor, icc, hypre) are not available with it.
   `tol` > 0 also stops the solve, after at least one iteration, once max over the faces of
   |r| / rho <= tol (the velocity's residual in velocity units, in the max norm, as Basilisk's
@@ -78,13 +80,16 @@ class Viscosity:
             self._setup_solver(boundary, prescribed)
 
     # -- the step -----------------------------------------------------------------------------
-    def apply(self, vel, mu, inv_rho, dt):
+    def apply(self, vel, mu, inv_rho, dt, rate=None):
         """vel += the viscous increment over dt. vel: MACVelocity (ghosts refreshed here);
-        mu: ghosted cell array; inv_rho: per component the ghosted face array of 1/rho."""
+        mu: ghosted cell array; inv_rho: per component the ghosted face array of 1/rho.
+        rate (implicit): a MACVelocity holding the last solve's increment / dt (zero before
+        the first): the solve starts from dt times it and leaves its own there; None: from
+        the explicit increment."""
         with log_event("viscosity"):
-            return self._apply(vel, mu, inv_rho, dt)
+            return self._apply(vel, mu, inv_rho, dt, rate)
 
-    def _apply(self, vel, mu, inv_rho, dt):
+    def _apply(self, vel, mu, inv_rho, dt, rate=None):
         vel.update_ghosts()  # the stress reads the neighbours of every face
         g = self.grid
         u, v, w = vel.arrays()
@@ -96,7 +101,7 @@ class Viscosity:
             for c, a in zip(vel.components, new):
                 c.data[...] = a
             return self.stats
-        return self._solve(vel, mu, inv_rho, dt)
+        return self._solve(vel, mu, inv_rho, dt, rate)
 
     # -- implicit -------------------------------------------------------------------------------
     def _setup_solver(self, boundary, prescribed):
@@ -106,12 +111,12 @@ class Viscosity:
         n = sum(self.sizes)
         self.offsets = np.cumsum([0] + self.sizes)
         # the right-hand side's unit weights and its result per component: views of one
-        # buffer each (the components are done one after the other)
+        # buffer each (the components are done one after the other; none without them)
         shapes = [g.faces[d].array_shape for d in range(g.dim)]
-        size = max(int(np.prod(sh)) for sh in shapes)
+        size = 0 if self.matrix_free else max(int(np.prod(sh)) for sh in shapes)
         ones, out = np.ones(size), np.zeros(size)
-        self.ones = [ones[:int(np.prod(sh))].reshape(sh) for sh in shapes]
-        self.out = [out[:int(np.prod(sh))].reshape(sh) for sh in shapes]
+        self.ones = [ones[:int(np.prod(sh))].reshape(sh) for sh in shapes] if size else None
+        self.out = [out[:int(np.prod(sh))].reshape(sh) for sh in shapes] if size else None
         self.x = PETSc.Vec().createMPI((n, PETSc.DECIDE), comm=g.comm)
         self.b = self.x.duplicate()
         self.codes = self._ghost_codes(g, boundary, prescribed, self.x.getOwnershipRange()[0])
@@ -229,7 +234,7 @@ class Viscosity:
         return [a[self.offsets[d]:self.offsets[d + 1]].reshape(g.faces[d].own_shape[::-1])
                 for d in range(g.dim)]
 
-    def _solve(self, vel, mu, inv_rho, dt):
+    def _solve(self, vel, mu, inv_rho, dt, rate=None):
         PETSc = petsc()
         g = self.grid
         t0 = time.perf_counter()
@@ -238,16 +243,21 @@ class Viscosity:
         ksp = self.ksp
         ksp.setOperators(self.A)  # new values: the preconditioner is set up anew
         u, v, w = vel.arrays()
-        # b = dt S(u) on the interior faces, 0 on the fixed ones; the first guess is the
-        # explicit increment dt S(u) / rho
+        # b = dt S(u) on the interior faces, 0 on the fixed ones (without the matrix: the
+        # product's kernel, the edges' mu made once); the first guess is the last step's
+        # increment rescaled to dt (zero on the first step: a better start than the explicit
+        # increment dt S(u) / rho, docs/performance.md, which is the guess without a rate)
         for d, (b, x) in enumerate(zip(self._split(self.b), self._split(self.x))):
-            out = self.out[d]
-            out[...] = 0.0
-            add_viscous_stress(d, u, v, w, mu, self.ones[d], out, *self.rest[d], g.dim,
-                               dt / g.h**2)
             own = g.faces[d].owned
-            b[...] = out[own]
-            x[...] = out[own] * inv_rho[d][own]
+            if self.matrix_free:
+                self.A.getPythonContext().stress(d, (u, v, w), dt, b)
+            else:
+                out = self.out[d]
+                out[...] = 0.0
+                add_viscous_stress(d, u, v, w, mu, self.ones[d], out, *self.rest[d], g.dim,
+                                   dt / g.h**2)
+                b[...] = out[own]
+            x[...] = b * inv_rho[d][own] if rate is None else dt * rate[d].owned
         if self.test is not None:  # the max-norm test weighs each face's residual by 1/rho
             for d, w in enumerate(self._split(self.inv_rho)):
                 w[...] = inv_rho[d][g.faces[d].owned]
@@ -268,6 +278,8 @@ class Viscosity:
                 f"rtol {ksp.getTolerances()[0]:g})")
         for d, x in enumerate(self._split(self.x)):
             vel[d].owned[...] += x
+            if rate is not None:
+                rate[d].owned[...] = x / dt
         self.stats = {"iterations": int(its), "solve_s": time.perf_counter() - t0}
         return self.stats
 
@@ -310,7 +322,7 @@ class _Product:
             mine = np.zeros(sh, dtype=np.int64)
             mine[lay.owned] = visc.offsets[d] + 1 + np.arange(visc.sizes[d]).reshape(
                 lay.own_shape[::-1])
-            self.local.append(code)  # (the diagonal's: which neighbour is the face itself)
+            self.local.append(code.reshape(-1))  # (the diagonal's: which neighbour is the face)
             special = box & ~(own & (code == mine))
             self.points.append(np.flatnonzero(special))
             self.codes.append(code.ravel()[self.points[-1]])
@@ -321,8 +333,10 @@ class _Product:
         self.flat = [w.reshape(-1) for w in self.work]
         self.shapes = np.array([w.shape for w in self.work], dtype=np.int64)
         self.cells = np.array(g.cells.array_shape, dtype=np.int64)
+        self.zero = np.zeros(0)  # stress's x
         # mu on the edges along each axis (the z axis in 2D), once per step
-        self.edges = [np.zeros(g.cells.array_shape) for _ in range(1 if g.dim == 2 else 3)]
+        self.edges = [np.zeros(g.cells.array_shape).reshape(-1)
+                      for _ in range(1 if g.dim == 2 else 3)]
         visc.codes = None  # the matrix's columns are not needed any more
 
     def set(self, mu, inv_rho, dt):
@@ -331,7 +345,7 @@ class _Product:
         self.flat_mu = np.ascontiguousarray(mu).reshape(-1)
         self.flat_inv_rho = [np.ascontiguousarray(a).reshape(-1) for a in inv_rho]
         for e, out in enumerate(self.edges):
-            edge_viscosity(mu, 2 if self.v.grid.dim == 2 else e, out)
+            edge_viscosity(mu, 2 if self.v.grid.dim == 2 else e, out.reshape(mu.shape))
 
     def mult(self, mat, x, y):
         PETSc = petsc()
@@ -345,23 +359,37 @@ class _Product:
             gather_points(self.points[d], self.codes[d], xl, gl, self.flat[d])
         c = self.dt / g.h**2
         for d, (xd, yd) in enumerate(zip(xs, v._split(y))):
-            if g.dim == 2:
-                ea = eb = self.edges[0]
-            else:  # the edges along the third axis of (d, a) and of (d, b)
-                a, b = [e for e in range(3) if e != d]
-                ea, eb = self.edges[3 - d - a], self.edges[3 - d - b]
             stress_product(d, *self.flat, self.shapes, xd.reshape(-1), self.flat_mu,
-                           self.cells, ea.reshape(-1), eb.reshape(-1), self.flat_inv_rho[d],
-                           v.own[d], v.rest[d], g.dim, c, yd.reshape(-1))
+                           self.cells, *self._edges(d), self.flat_inv_rho[d], v.own[d],
+                           v.rest[d], g.dim, c, yd.reshape(-1))
 
     multTranspose = mult  # R - dt S is symmetric
+
+    def stress(self, d, vel, dt, out):
+        """out = dt S(u)_d on the owned faces of component d (0 on the fixed ones): the
+        product's kernel with x = 0 and -dt, on the velocity's own ghosted arrays vel."""
+        v, g = self.v, self.v.grid
+        if self.zero.size < out.size:
+            self.zero = np.zeros(out.size)
+        stress_product(d, *[a.reshape(-1) for a in vel], self.shapes, self.zero[:out.size],
+                       self.flat_mu, self.cells, *self._edges(d), self.flat_inv_rho[d],
+                       v.own[d], v.rest[d], g.dim, -dt / g.h**2, out.reshape(-1))
 
     def getDiagonal(self, mat, diag):
         v, g = self.v, self.v.grid
         c = self.dt / g.h**2
         for d, dd in enumerate(v._split(diag)):
-            stress_diagonal(d, self.local[d], self.mu, self.inv_rho[d], v.own[d],
-                            v.rest[d], g.dim, c, dd)
+            ea, eb = self._edges(d)
+            stress_diagonal(d, self.local[d], self.shapes, self.flat_mu, self.cells, ea, eb,
+                            self.flat_inv_rho[d], v.own[d], v.rest[d], g.dim, c,
+                            dd.reshape(-1))
+
+    def _edges(self, d):
+        """The flat edge viscosities of component d's shear terms along a and b."""
+        if self.v.grid.dim == 2:
+            return self.edges[0], self.edges[0]
+        a, b = [e for e in range(3) if e != d]  # the edges along the third axis of (d, a)
+        return self.edges[3 - d - a], self.edges[3 - d - b]  # and of (d, b)
 
 
 def off_block(indptr, cols, own):

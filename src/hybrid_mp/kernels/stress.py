@@ -127,6 +127,39 @@ def _shear_flat(U, A, e, i, uc, um, up, ac, am, ap, apm, elo, ehi):
     return tau_hi - tau_lo
 
 
+@inline
+def _setup_flat(d, u, v, w, shapes):
+    """Component d's array U, the other two A, B (`_axes`) among the flat u, v, w, their
+    shapes, and the unit offsets of d, a and b."""
+    _, _, _, dx, dy, dz, ax, ay, az, bx, by, bz = _axes(d, shapes, shapes, shapes)
+    a = 1 if d == 0 else 0
+    b = 1 if d == 2 else 2
+    U = u if d == 0 else (v if d == 1 else w)
+    A = u if a == 0 else v
+    B = v if b == 1 else w
+    return (U, A, B, shapes[d], shapes[a], shapes[b], dx, dy, dz, ax, ay, az, bx, by, bz)
+
+
+@inline
+def _row_bases(k, j, sU, sA, sB, cells, dx, dy, dz, ax, ay, az, bx, by, bz):
+    """The unsigned flat row bases (`_flat`) at row (k, j) of every point the stencil of a
+    face of component d reads, so that point (k', j', i') is base + i: U's neighbours along
+    d, a and b (minus, plus), A's and B's four points (centre, -d, +a, +a-d), the cells
+    above and below (mc, ml: also the lower edges' in `edge_viscosity`) and the upper edges
+    along a and b. A negative offset along x is taken off the base: i - 1 >= 0 on the
+    interior."""
+    dm = np.uint64(dx)
+    return (_flat(k - dz, j - dy, 0, sU) - dm, _flat(k + dz, j + dy, dx, sU),
+            _flat(k - az, j - ay, 0, sU) - np.uint64(ax), _flat(k + az, j + ay, ax, sU),
+            _flat(k - bz, j - by, 0, sU) - np.uint64(bx), _flat(k + bz, j + by, bx, sU),
+            _flat(k, j, 0, sA), _flat(k - dz, j - dy, 0, sA) - dm,
+            _flat(k + az, j + ay, ax, sA), _flat(k + az - dz, j + ay - dy, ax, sA) - dm,
+            _flat(k, j, 0, sB), _flat(k - dz, j - dy, 0, sB) - dm,
+            _flat(k + bz, j + by, bx, sB), _flat(k + bz - dz, j + by - dy, bx, sB) - dm,
+            _flat(k, j, 0, cells), _flat(k - dz, j - dy, 0, cells) - dm,
+            _flat(k + az, j + ay, ax, cells), _flat(k + bz, j + by, bx, cells))
+
+
 @kernel_ieee
 def stress_product(d, u, v, w, shapes, x, mu, cells, ea, eb, inv_rho, own, rest, dim, c, y):
     """y = (R - c S) x on the owned faces of component d, R = diag(rho): the implicit step's
@@ -140,13 +173,7 @@ def stress_product(d, u, v, w, shapes, x, mu, cells, ea, eb, inv_rho, own, rest,
     faces in the local vectors; own / rest: the owned and the interior bounds (i0, i1, j0,
     j1, k0, k1). A fixed face's row is rho x. Flat arrays and unsigned row bases: the
     innermost loop vectorises (`_flat`); the arithmetic is `_stress`'s, in its order."""
-    _, _, _, dx, dy, dz, ax, ay, az, bx, by, bz = _axes(d, mu, mu, mu)
-    U = u if d == 0 else (v if d == 1 else w)
-    a = 1 if d == 0 else 0
-    b = 1 if d == 2 else 2
-    A = u if a == 0 else v
-    B = v if b == 1 else w
-    sU, sA, sB = shapes[d], shapes[a], shapes[b]
+    U, A, B, sU, sA, sB, dx, dy, dz, ax, ay, az, bx, by, bz = _setup_flat(d, u, v, w, shapes)
     oi0, oi1, oj0, oj1, ok0, ok1 = own
     i0, i1, j0, j1, k0, k1 = rest
     mx, my = oi1 - oi0, oj1 - oj0
@@ -162,21 +189,8 @@ def stress_product(d, u, v, w, shapes, x, mu, cells, ea, eb, inv_rho, own, rest,
                 y[ro + i] = (1.0 / inv_rho[rU + i]) * x[ro + i]
             if not inner:
                 continue
-            # row bases of every point the stencil reads (a negative offset along x is
-            # taken off the base: i - 1 >= 0 on the interior)
-            dm = np.uint64(dx)
-            um = _flat(k - dz, j - dy, 0, sU) - dm
-            udp = _flat(k + dz, j + dy, dx, sU)
-            uam, uap = _flat(k - az, j - ay, 0, sU) - np.uint64(ax), _flat(k + az, j + ay, ax, sU)
-            ubm, ubp = _flat(k - bz, j - by, 0, sU) - np.uint64(bx), _flat(k + bz, j + by, bx, sU)
-            ac, am = _flat(k, j, 0, sA), _flat(k - dz, j - dy, 0, sA) - dm
-            ap = _flat(k + az, j + ay, ax, sA)
-            apm = _flat(k + az - dz, j + ay - dy, ax, sA) - dm
-            bc, bm = _flat(k, j, 0, sB), _flat(k - dz, j - dy, 0, sB) - dm
-            bp = _flat(k + bz, j + by, bx, sB)
-            bpm = _flat(k + bz - dz, j + by - dy, bx, sB) - dm
-            mc, mlo = _flat(k, j, 0, cells), _flat(k - dz, j - dy, 0, cells) - dm
-            eah, ebh = _flat(k + az, j + ay, ax, cells), _flat(k + bz, j + by, bx, cells)
+            (um, udp, uam, uap, ubm, ubp, ac, am, ap, apm, bc, bm, bp, bpm, mc, mlo, eah,
+             ebh) = _row_bases(k, j, sU, sA, sB, cells, dx, dy, dz, ax, ay, az, bx, by, bz)
             if dim == 3:  # two loops: a branch inside would keep it from vectorising
                 for i in range(np.uint64(i0), np.uint64(i1)):
                     uc = U[rU + i]
@@ -192,6 +206,46 @@ def stress_product(d, u, v, w, shapes, x, mu, cells, ea, eb, inv_rho, own, rest,
                     s = 2.0 * (m0 * (U[udp + i] - uc) - mm * (uc - U[um + i]))
                     s += _shear_flat(U, A, ea, i, uc, uam, uap, ac, am, ap, apm, mc, eah)
                     y[ro + i] = (1.0 / inv_rho[rU + i]) * x[ro + i] - c * s
+
+
+@kernel_ieee
+def stress_diagonal(d, codes, shapes, mu, cells, ea, eb, inv_rho, own, rest, dim, c, dg):
+    """The diagonal of R - c S (`stress_product`'s operator, same arguments; codes: component
+    d's flat ghosted local codes) into the flat block dg: rho - c times the centre's
+    coefficient and those of the neighbours whose code is this face's own (+-: a wall mirror
+    of the face itself), as `stress_rows` merges them."""
+    C, _, _, sU, sA, sB, dx, dy, dz, ax, ay, az, bx, by, bz = _setup_flat(d, codes, codes,
+                                                                          codes, shapes)
+    oi0, oi1, oj0, oj1, ok0, ok1 = own
+    i0, i1, j0, j1, k0, k1 = rest
+    mx, my = oi1 - oi0, oj1 - oj0
+    for k in range(ok0, ok1):
+        for j in range(oj0, oj1):
+            ro = np.uint64(((k - ok0) * my + (j - oj0)) * mx - oi0)
+            rU = _flat(k, j, 0, sU)
+            inner = j0 <= j < j1 and k0 <= k < k1
+            lo, hi = (i0, i1) if inner else (oi1, oi1)
+            for i in range(np.uint64(oi0), np.uint64(lo)):
+                dg[ro + i] = 1.0 / inv_rho[rU + i]
+            for i in range(np.uint64(hi), np.uint64(oi1)):
+                dg[ro + i] = 1.0 / inv_rho[rU + i]
+            if not inner:
+                continue
+            (um, udp, uam, uap, ubm, ubp, _, _, _, _, _, _, _, _, mc, mlo, eah,
+             ebh) = _row_bases(k, j, sU, sA, sB, cells, dx, dy, dz, ax, ay, az, bx, by, bz)
+            for i in range(np.uint64(i0), np.uint64(i1)):
+                me = C[rU + i]
+                m0, mm = mu[mc + i], mu[mlo + i]
+                coef = -2.0 * (m0 + mm)
+                coef += _self(me, C[um + i], 2.0 * mm)
+                coef += _self(me, C[udp + i], 2.0 * m0)
+                elo, ehi = ea[mc + i], ea[eah + i]
+                coef += _self(me, C[uam + i], elo) + _self(me, C[uap + i], ehi) - (elo + ehi)
+                if dim == 3:
+                    elo, ehi = eb[mc + i], eb[ebh + i]
+                    coef += (_self(me, C[ubm + i], elo) + _self(me, C[ubp + i], ehi)
+                             - (elo + ehi))
+                dg[ro + i] = 1.0 / inv_rho[rU + i] - c * coef
 
 
 @inline
@@ -335,45 +389,6 @@ def stress_rows(d, eu, ev, ew, mu, inv_rho, own, rest, dim, c, row0, r0, pos, in
                 if pattern:
                     indptr[r] = p
     pos[0], pos[1], pos[2] = p, pd, po
-
-
-@kernel
-def stress_diagonal(d, codes, mu, inv_rho, own, rest, dim, c, dg):
-    """The diagonal of R - c S (`stress_product`'s operator) on the owned faces of component
-    d, into their (z, y, x) block dg: rho - c times the centre's coefficient and those of the
-    neighbours along the stencil whose code is this face's own (+-: a wall mirror of the face
-    itself), as `stress_rows` merges them. codes: component d's ghosted local codes."""
-    oi0, oi1, oj0, oj1, ok0, ok1 = own
-    i0, i1, j0, j1, k0, k1 = rest
-    _, _, _, dx, dy, dz, ax, ay, az, bx, by, bz = _axes(d, mu, mu, mu)
-    for k in range(ok0, ok1):
-        for j in range(oj0, oj1):
-            for i in range(oi0, oi1):
-                rho = 1.0 / inv_rho[k, j, i]
-                if not (i0 <= i < i1 and j0 <= j < j1 and k0 <= k < k1):
-                    dg[k - ok0, j - oj0, i - oi0] = rho
-                    continue
-                me = codes[k, j, i]
-                m0, mm = mu[k, j, i], mu[k - dz, j - dy, i - dx]
-                coef = -2.0 * (m0 + mm)
-                coef += _self(me, codes[k - dz, j - dy, i - dx], 2.0 * mm)
-                coef += _self(me, codes[k + dz, j + dy, i + dx], 2.0 * m0)
-                coef += _self_shear(codes, mu, k, j, i, dx, dy, dz, ax, ay, az, me, m0, mm)
-                if dim == 3:
-                    coef += _self_shear(codes, mu, k, j, i, dx, dy, dz, bx, by, bz, me, m0, mm)
-                dg[k - ok0, j - oj0, i - oi0] = rho - c * coef
-
-
-@inline
-def _self_shear(codes, mu, k, j, i, dx, dy, dz, ax, ay, az, me, m0, mm):
-    """The shear terms along axis a of the diagonal (`stress_diagonal`): minus the two edge
-    viscosities, plus the neighbours' that are this face or its mirror."""
-    mu_lo = 0.25 * (m0 + mm + mu[k - az, j - ay, i - ax]
-                    + mu[k - az - dz, j - ay - dy, i - ax - dx])
-    mu_hi = 0.25 * (mu[k + az, j + ay, i + ax] + mu[k + az - dz, j + ay - dy, i + ax - dx]
-                    + m0 + mm)
-    return (_self(me, codes[k - az, j - ay, i - ax], mu_lo)
-            + _self(me, codes[k + az, j + ay, i + ax], mu_hi) - (mu_lo + mu_hi))
 
 
 @inline
