@@ -358,10 +358,12 @@ def test_implicit_step_agrees_on_1_2_and_3_ranks(mpi_script, tmp_path, matrix):
 @pytest.mark.mpi
 @pytest.mark.parametrize("matrix", ["sbaij", "none"])
 def test_implicit_viscosity_run_restarts_exactly(tmp_path, matrix):
-    """Also the first guess (the last increment, `viscous_rate`) comes back from the
-    checkpoint: from another guess the solve would stop at another iterate."""
+    """Also the first guess of viscosity.first_guess = "last" (the last increment,
+    `viscous_rate`) comes back from the checkpoint: from another guess the solve would stop
+    at another iterate."""
     args = ["rising-bubble", "--set", "grid.resolution=32", "--set", "viscosity.scheme=implicit",
-            "--set", f"viscosity.matrix={matrix}", "--t-end", "0.3", "--frames", "6", "--quiet"]
+            "--set", f"viscosity.matrix={matrix}", "--set", "viscosity.first_guess=last",
+            "--t-end", "0.3", "--frames", "6", "--quiet"]
     a, b = (final_state(d) for d in restarted_run(args, tmp_path, steps=9))
     for key in a:
         diff = np.abs(a[key] - b[key]).max()

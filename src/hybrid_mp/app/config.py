@@ -17,6 +17,7 @@ from hybrid_mp.core.grid import FACES
 from hybrid_mp.errors import UsageError
 from hybrid_mp.flow.pressure import PRECONDITIONERS as PRESSURE_PRECONDITIONERS
 from hybrid_mp.flow.surface_tension import METHODS as SURFACE_TENSION_METHODS
+from hybrid_mp.flow.viscosity import GUESSES as VISCOSITY_GUESSES
 from hybrid_mp.flow.viscosity import MATRICES as VISCOSITY_MATRICES
 from hybrid_mp.flow.viscosity import SCHEMES as VISCOSITY_SCHEMES
 from hybrid_mp.interface.phase import METHODS as FACE_DENSITY_METHODS
@@ -136,6 +137,12 @@ def base_schema():
                             "e.g. hypre or gamg), or none (matrix-free: the stress kernel "
                             "applied each iteration, CG + Jacobi; no matrix held)",
                             choices=VISCOSITY_MATRICES),
+            "first_guess": Param("explicit", "str", "the implicit viscous solve's first "
+                                 "guess: the explicit increment dt S(u) / rho, or last: the "
+                                 "last step's increment rescaled to dt (zero on the first "
+                                 "step; fewer iterations, kept in the checkpoint as the field "
+                                 "viscous_rate so a restart is exact)",
+                                 choices=VISCOSITY_GUESSES),
             "mu_blend": Param("arithmetic", "str", "viscosity of the cells across the "
                               "interface from the water indicator: arithmetic, harmonic, or "
                               "sharp (the phase holding at least half the cell)",

@@ -94,9 +94,9 @@ class TwoPhaseFlow(Stage):
         self.viscosity = Viscosity(g, self.boundary, prescribed, v["scheme"], v["rtol"],
                                    matrix=v["matrix"], tol=v["tol"])
         self._viscous_rate = None  # the implicit solve's last increment / dt: its first guess
-        if v["scheme"] == "implicit":  # a state field, so a restart starts from the same one
-            rate = self._viscous_rate = g.new_velocity("viscous_rate")
-            state.fields["viscous_rate"] = rate
+        if v["scheme"] == "implicit" and v["first_guess"] == "last":  # a state field, so a
+            rate = self._viscous_rate = g.new_velocity("viscous_rate")  # restart starts
+            state.fields["viscous_rate"] = rate  # from the same one
             state.rebuildable.update(c.name for c in rate.components)  # zero if missing
         self._figures = {k: math.nan for k in ("iterations", "residual", "div_max", "setup_s",
                                                "solve_s", "amg_rebuilt", "kinetic_energy",

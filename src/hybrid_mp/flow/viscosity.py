@@ -21,9 +21,10 @@
   the ranks), which CG can use; on the 64^3 bubble it needs 8 iterations where Jacobi needs 22
   (docs/performance.md); any -viscosity_pc_type that takes the matrix works. KSP options prefix `viscosity_` (e.g.
   -viscosity_ksp_monitor); the convergence test uses the unpreconditioned residual
-  relative to ||dt S(u)||; the first guess is the last step's increment rescaled to this
-  dt (`apply`'s rate: the flow keeps it as the state field `viscous_rate`, so a checkpoint
-  holds it and a restart is exact; zero on the first step). Backward Euler's error
+  relative to ||dt S(u)||; the first guess is the explicit increment, or (given `apply` a
+  rate: viscosity.first_guess = "last") the last step's increment rescaled to this dt (the
+  flow keeps it as the state field `viscous_rate`, so a checkpoint holds it and a restart
+  is exact; zero on the first step). Backward Euler's error
   is first order in dt, as the explicit form's; the same scheme as Popinet's Basilisk
   `viscosity.h` (backward Euler for the full stress with variable mu, solved there by
   multigrid).
@@ -55,6 +56,8 @@ from hybrid_mp.stack import petsc
 SCHEMES = ("explicit", "implicit")
 # the operator: assembled symmetric (upper triangle) or full, or none (matrix-free)
 MATRICES = ("sbaij", "aij", "none")
+# the implicit solve's first guess: the explicit increment, or the last step's (`apply`'s rate)
+GUESSES = ("explicit", "last")
 
 
 def explicit_limit(h, dim, nu_max):
