@@ -2,7 +2,9 @@
 (the explicit step, the implicit step's right-hand side) and the rows of the implicit step's
 matrix R - dt S, assembled from the same stencil."""
 
-from hybrid_mp.kernels import inline, kernel
+import numpy as np
+
+from hybrid_mp.kernels import inline, kernel, kernel_ieee
 
 
 @kernel
@@ -92,47 +94,158 @@ def _stress(U, A, B, k, j, i, dx, dy, dz, ax, ay, az, bx, by, bz, m0, mm, lo_a, 
 
 
 @kernel
-def gather_codes(codes, x, ghosts, out, box):
-    """out[p] = x's value at the point whose local code is codes[p] (see `stress_product`),
-    on the points of box = (i0, i1, j0, j1, k0, k1); 0 where the code is 0."""
+def gather_points(points, codes, x, ghosts, out):
+    """out[points[p]] = the value at local code codes[p] (see `stress_product`): x's entry,
+    or a ghost value from another rank, negated for a negative code; 0 for code 0. out is a
+    flat ghosted array; points are the few whose code is not their own owned entry (the
+    layer around the owned block, the fixed faces in it)."""
     n = x.size
-    i0, i1, j0, j1, k0, k1 = box
-    for k in range(k0, k1):
-        for j in range(j0, j1):
-            for i in range(i0, i1):
-                code = codes[k, j, i]
-                if code == 0:
-                    out[k, j, i] = 0.0
-                    continue
-                at = abs(code) - 1
-                val = x[at] if at < n else ghosts[at - n]
-                out[k, j, i] = val if code > 0 else -val
+    for p in range(points.size):
+        code = codes[p]
+        val = 0.0
+        if code != 0:
+            at = abs(code) - 1
+            val = x[at] if at < n else ghosts[at - n]
+            if code < 0:
+                val = -val
+        out[points[p]] = val
 
 
-@kernel
-def stress_product(d, u, v, w, x, mu, ea, eb, inv_rho, own, rest, dim, c, y):
+@inline
+def _flat(k, j, i, shape):
+    """The flat (C order) index of (k, j, i) in an array of `shape`, unsigned: an unsigned
+    index needs no negative-index wrap-around, which keeps LLVM from vectorising."""
+    return np.uint64((k * shape[1] + j) * shape[2] + i)
+
+
+@inline
+def _shear_flat(U, A, e, i, uc, um, up, ac, am, ap, apm, elo, ehi):
+    """`_shear` on flat arrays: the row bases (`_flat`) of U's neighbours along the axis,
+    of A's four points and of the two edges' viscosities in e, at unsigned column i."""
+    tau_lo = e[elo + i] * ((uc - U[um + i]) + (A[ac + i] - A[am + i]))
+    tau_hi = e[ehi + i] * ((U[up + i] - uc) + (A[ap + i] - A[apm + i]))
+    return tau_hi - tau_lo
+
+
+@inline
+def _setup_flat(d, u, v, w, shapes):
+    """Component d's array U, the other two A, B (`_axes`) among the flat u, v, w, their
+    shapes, and the unit offsets of d, a and b."""
+    _, _, _, dx, dy, dz, ax, ay, az, bx, by, bz = _axes(d, shapes, shapes, shapes)
+    a = 1 if d == 0 else 0
+    b = 1 if d == 2 else 2
+    U = u if d == 0 else (v if d == 1 else w)
+    A = u if a == 0 else v
+    B = v if b == 1 else w
+    return (U, A, B, shapes[d], shapes[a], shapes[b], dx, dy, dz, ax, ay, az, bx, by, bz)
+
+
+@inline
+def _row_bases(k, j, sU, sA, sB, cells, dx, dy, dz, ax, ay, az, bx, by, bz):
+    """The unsigned flat row bases (`_flat`) at row (k, j) of every point the stencil of a
+    face of component d reads, so that point (k', j', i') is base + i: U's neighbours along
+    d, a and b (minus, plus), A's and B's four points (centre, -d, +a, +a-d), the cells
+    above and below (mc, ml: also the lower edges' in `edge_viscosity`) and the upper edges
+    along a and b. A negative offset along x is taken off the base: i - 1 >= 0 on the
+    interior."""
+    dm = np.uint64(dx)
+    return (_flat(k - dz, j - dy, 0, sU) - dm, _flat(k + dz, j + dy, dx, sU),
+            _flat(k - az, j - ay, 0, sU) - np.uint64(ax), _flat(k + az, j + ay, ax, sU),
+            _flat(k - bz, j - by, 0, sU) - np.uint64(bx), _flat(k + bz, j + by, bx, sU),
+            _flat(k, j, 0, sA), _flat(k - dz, j - dy, 0, sA) - dm,
+            _flat(k + az, j + ay, ax, sA), _flat(k + az - dz, j + ay - dy, ax, sA) - dm,
+            _flat(k, j, 0, sB), _flat(k - dz, j - dy, 0, sB) - dm,
+            _flat(k + bz, j + by, bx, sB), _flat(k + bz - dz, j + by - dy, bx, sB) - dm,
+            _flat(k, j, 0, cells), _flat(k - dz, j - dy, 0, cells) - dm,
+            _flat(k + az, j + ay, ax, cells), _flat(k + bz, j + by, bx, cells))
+
+
+@kernel_ieee
+def stress_product(d, u, v, w, shapes, x, mu, cells, ea, eb, inv_rho, own, rest, dim, c, y):
     """y = (R - c S) x on the owned faces of component d, R = diag(rho): the implicit step's
-    operator without its matrix. u, v, w: ghosted arrays of x with the fixed faces (walls,
-    inflow planes) at zero and every ghost refreshed, made by `gather_codes` from local codes
-    +-(index + 1) into [x's local part, its ghost values from other ranks] (a wall mirror's
-    sign included); ea, eb: `edge_viscosity` of the edges along the axes other than d and a,
-    d and b (`_axes`; eb unused in 2D); x, y: (z, y, x) blocks of the owned faces of
-    component d in the local vectors; own / rest: the owned and the interior bounds (i0, i1,
-    j0, j1, k0, k1). A fixed face's row is rho x."""
-    U, A, B, dx, dy, dz, ax, ay, az, bx, by, bz = _axes(d, u, v, w)
+    operator without its matrix. u, v, w: the flat ghosted arrays of x (component shapes in
+    `shapes`, (3, 3) rows (z, y, x); in 2D w is unused) with the fixed faces (walls, inflow
+    planes) at zero and every ghost refreshed (`gather_points`: local codes +-(index + 1)
+    into [x's local part, its ghost values from other ranks], a wall mirror's sign
+    included); mu, ea, eb: flat cell arrays of shape `cells`: mu and `edge_viscosity` of the
+    edges along the axes other than d and a, d and b (`_axes`; eb unused in 2D); inv_rho:
+    component d's flat ghosted 1/rho; x, y: the flat (z, y, x) blocks of component d's owned
+    faces in the local vectors; own / rest: the owned and the interior bounds (i0, i1, j0,
+    j1, k0, k1). A fixed face's row is rho x. Flat arrays and unsigned row bases: the
+    innermost loop vectorises (`_flat`); the arithmetic is `_stress`'s, in its order."""
+    U, A, B, sU, sA, sB, dx, dy, dz, ax, ay, az, bx, by, bz = _setup_flat(d, u, v, w, shapes)
     oi0, oi1, oj0, oj1, ok0, ok1 = own
     i0, i1, j0, j1, k0, k1 = rest
+    mx, my = oi1 - oi0, oj1 - oj0
     for k in range(ok0, ok1):
         for j in range(oj0, oj1):
-            for i in range(oi0, oi1):
-                xa = x[k - ok0, j - oj0, i - oi0]
-                val = (1.0 / inv_rho[k, j, i]) * xa  # rho x, as the matrix's rows
-                if i0 <= i < i1 and j0 <= j < j1 and k0 <= k < k1:
-                    val -= c * _stress(
-                        U, A, B, k, j, i, dx, dy, dz, ax, ay, az, bx, by, bz, mu[k, j, i],
-                        mu[k - dz, j - dy, i - dx], ea[k, j, i], ea[k + az, j + ay, i + ax],
-                        eb[k, j, i], eb[k + bz, j + by, i + bx], dim)
-                y[k - ok0, j - oj0, i - oi0] = val
+            ro = np.uint64(((k - ok0) * my + (j - oj0)) * mx - oi0)  # x's, y's row base
+            rU = _flat(k, j, 0, sU)
+            inner = j0 <= j < j1 and k0 <= k < k1
+            lo, hi = (i0, i1) if inner else (oi1, oi1)
+            for i in range(np.uint64(oi0), np.uint64(lo)):
+                y[ro + i] = (1.0 / inv_rho[rU + i]) * x[ro + i]  # rho x, as the matrix's rows
+            for i in range(np.uint64(hi), np.uint64(oi1)):
+                y[ro + i] = (1.0 / inv_rho[rU + i]) * x[ro + i]
+            if not inner:
+                continue
+            (um, udp, uam, uap, ubm, ubp, ac, am, ap, apm, bc, bm, bp, bpm, mc, mlo, eah,
+             ebh) = _row_bases(k, j, sU, sA, sB, cells, dx, dy, dz, ax, ay, az, bx, by, bz)
+            if dim == 3:  # two loops: a branch inside would keep it from vectorising
+                for i in range(np.uint64(i0), np.uint64(i1)):
+                    uc = U[rU + i]
+                    m0, mm = mu[mc + i], mu[mlo + i]
+                    s = 2.0 * (m0 * (U[udp + i] - uc) - mm * (uc - U[um + i]))
+                    s += _shear_flat(U, A, ea, i, uc, uam, uap, ac, am, ap, apm, mc, eah)
+                    s += _shear_flat(U, B, eb, i, uc, ubm, ubp, bc, bm, bp, bpm, mc, ebh)
+                    y[ro + i] = (1.0 / inv_rho[rU + i]) * x[ro + i] - c * s
+            else:
+                for i in range(np.uint64(i0), np.uint64(i1)):
+                    uc = U[rU + i]
+                    m0, mm = mu[mc + i], mu[mlo + i]
+                    s = 2.0 * (m0 * (U[udp + i] - uc) - mm * (uc - U[um + i]))
+                    s += _shear_flat(U, A, ea, i, uc, uam, uap, ac, am, ap, apm, mc, eah)
+                    y[ro + i] = (1.0 / inv_rho[rU + i]) * x[ro + i] - c * s
+
+
+@kernel_ieee
+def stress_diagonal(d, codes, shapes, mu, cells, ea, eb, inv_rho, own, rest, dim, c, dg):
+    """The diagonal of R - c S (`stress_product`'s operator, same arguments; codes: component
+    d's flat ghosted local codes) into the flat block dg: rho - c times the centre's
+    coefficient and those of the neighbours whose code is this face's own (+-: a wall mirror
+    of the face itself), as `stress_rows` merges them."""
+    C, _, _, sU, sA, sB, dx, dy, dz, ax, ay, az, bx, by, bz = _setup_flat(d, codes, codes,
+                                                                          codes, shapes)
+    oi0, oi1, oj0, oj1, ok0, ok1 = own
+    i0, i1, j0, j1, k0, k1 = rest
+    mx, my = oi1 - oi0, oj1 - oj0
+    for k in range(ok0, ok1):
+        for j in range(oj0, oj1):
+            ro = np.uint64(((k - ok0) * my + (j - oj0)) * mx - oi0)
+            rU = _flat(k, j, 0, sU)
+            inner = j0 <= j < j1 and k0 <= k < k1
+            lo, hi = (i0, i1) if inner else (oi1, oi1)
+            for i in range(np.uint64(oi0), np.uint64(lo)):
+                dg[ro + i] = 1.0 / inv_rho[rU + i]
+            for i in range(np.uint64(hi), np.uint64(oi1)):
+                dg[ro + i] = 1.0 / inv_rho[rU + i]
+            if not inner:
+                continue
+            (um, udp, uam, uap, ubm, ubp, _, _, _, _, _, _, _, _, mc, mlo, eah,
+             ebh) = _row_bases(k, j, sU, sA, sB, cells, dx, dy, dz, ax, ay, az, bx, by, bz)
+            for i in range(np.uint64(i0), np.uint64(i1)):
+                me = C[rU + i]
+                m0, mm = mu[mc + i], mu[mlo + i]
+                coef = -2.0 * (m0 + mm)
+                coef += _self(me, C[um + i], 2.0 * mm)
+                coef += _self(me, C[udp + i], 2.0 * m0)
+                elo, ehi = ea[mc + i], ea[eah + i]
+                coef += _self(me, C[uam + i], elo) + _self(me, C[uap + i], ehi) - (elo + ehi)
+                if dim == 3:
+                    elo, ehi = eb[mc + i], eb[ebh + i]
+                    coef += (_self(me, C[ubm + i], elo) + _self(me, C[ubp + i], ehi)
+                             - (elo + ehi))
+                dg[ro + i] = 1.0 / inv_rho[rU + i] - c * coef
 
 
 @inline
@@ -276,45 +389,6 @@ def stress_rows(d, eu, ev, ew, mu, inv_rho, own, rest, dim, c, row0, r0, pos, in
                 if pattern:
                     indptr[r] = p
     pos[0], pos[1], pos[2] = p, pd, po
-
-
-@kernel
-def stress_diagonal(d, codes, mu, inv_rho, own, rest, dim, c, dg):
-    """The diagonal of R - c S (`stress_product`'s operator) on the owned faces of component
-    d, into their (z, y, x) block dg: rho - c times the centre's coefficient and those of the
-    neighbours along the stencil whose code is this face's own (+-: a wall mirror of the face
-    itself), as `stress_rows` merges them. codes: component d's ghosted local codes."""
-    oi0, oi1, oj0, oj1, ok0, ok1 = own
-    i0, i1, j0, j1, k0, k1 = rest
-    _, _, _, dx, dy, dz, ax, ay, az, bx, by, bz = _axes(d, mu, mu, mu)
-    for k in range(ok0, ok1):
-        for j in range(oj0, oj1):
-            for i in range(oi0, oi1):
-                rho = 1.0 / inv_rho[k, j, i]
-                if not (i0 <= i < i1 and j0 <= j < j1 and k0 <= k < k1):
-                    dg[k - ok0, j - oj0, i - oi0] = rho
-                    continue
-                me = codes[k, j, i]
-                m0, mm = mu[k, j, i], mu[k - dz, j - dy, i - dx]
-                coef = -2.0 * (m0 + mm)
-                coef += _self(me, codes[k - dz, j - dy, i - dx], 2.0 * mm)
-                coef += _self(me, codes[k + dz, j + dy, i + dx], 2.0 * m0)
-                coef += _self_shear(codes, mu, k, j, i, dx, dy, dz, ax, ay, az, me, m0, mm)
-                if dim == 3:
-                    coef += _self_shear(codes, mu, k, j, i, dx, dy, dz, bx, by, bz, me, m0, mm)
-                dg[k - ok0, j - oj0, i - oi0] = rho - c * coef
-
-
-@inline
-def _self_shear(codes, mu, k, j, i, dx, dy, dz, ax, ay, az, me, m0, mm):
-    """The shear terms along axis a of the diagonal (`stress_diagonal`): minus the two edge
-    viscosities, plus the neighbours' that are this face or its mirror."""
-    mu_lo = 0.25 * (m0 + mm + mu[k - az, j - ay, i - ax]
-                    + mu[k - az - dz, j - ay - dy, i - ax - dx])
-    mu_hi = 0.25 * (mu[k + az, j + ay, i + ax] + mu[k + az - dz, j + ay - dy, i + ax - dx]
-                    + m0 + mm)
-    return (_self(me, codes[k - az, j - ay, i - ax], mu_lo)
-            + _self(me, codes[k + az, j + ay, i + ax], mu_hi) - (mu_lo + mu_hi))
 
 
 @inline
